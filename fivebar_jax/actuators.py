@@ -1,0 +1,31 @@
+"""Drive-train terms of the actuated joints: friction, armature, current <-> torque.
+
+All functions take ``ActuatorParams`` and broadcast over (..., 2) = (joint 2, joint 5).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from fivebar_jax.params import ActuatorParams
+
+
+def smooth_sign(a: ActuatorParams, w):
+    """tanh(omega / coulomb_smoothing): a differentiable sign(omega), (..., 2)."""
+    return jnp.tanh(w / a.coulomb_smoothing)
+
+
+def friction_torque(a: ActuatorParams, w):
+    """Joint friction torque [N m] that opposes motion, (..., 2).
+
+    tau_f = viscous * w + (coulomb + stribeck_static * exp(-(w / stribeck_velocity)^2))
+            * tanh(w / coulomb_smoothing)
+    With stribeck_static = 0 (the default) this is viscous plus smoothed Coulomb friction.
+    """
+    breakaway = a.coulomb + a.stribeck_static * jnp.exp(-((w / a.stribeck_velocity) ** 2))
+    return a.viscous * w + breakaway * smooth_sign(a, w)
+
+
+def friction_power(a: ActuatorParams, w):
+    """Power [W] dissipated by friction, (...,): sum over joints of tau_f * w (always >= 0)."""
+    return jnp.sum(friction_torque(a, w) * w, axis=-1)

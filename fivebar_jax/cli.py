@@ -1,0 +1,59 @@
+"""The ``fivebar`` command line.
+
+Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
+``run(args) -> int``; this file only maps names to modules (imported lazily, so
+``fivebar --help`` stays fast). Errors the user can fix (bad files, bad values, unreachable
+targets) end with a one-line ``fivebar <cmd>: error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Keep in pipeline order.
+COMMANDS = {
+    "pipeline": ("fivebar_jax.commands.pipeline",
+                 "the whole job on the built-in virtual robot"),
+    "simulate": ("fivebar_jax.commands.simulate",
+                 "closed-loop CTC simulation; writes a log CSV, plots and a JSON summary"),
+}
+
+
+class UserError(Exception):
+    """A problem with the user's input; reported as one line, exit code 2."""
+
+
+def _user_errors():
+    from fivebar_jax.kinematics import KinematicsError
+    from fivebar_jax.params import ParamsError
+
+    return (UserError, ParamsError, KinematicsError, FileNotFoundError, ValueError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fivebar", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except _user_errors() as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"fivebar {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,277 @@
+"""Position, velocity and acceleration kinematics of the five-bar, in closed form.
+
+Every function is pure, takes ``FiveBarParams`` first, broadcasts over leading batch
+dimensions (``(..., 2)`` in, ``(..., 2)`` out) and works under jit, vmap and grad.
+Angles are absolute link angles from +x [rad]; positions [m]; rates [rad/s, m/s].
+
+The closed forms are derived from the loop closure
+
+    B + L2 e(theta2) + L3 e(theta3) = P = A + L5 e(theta5) + L4 e(theta4),  e(t) = (cos t, sin t)
+
+(the paper's eqs. 2-45 carry typos; these are re-derived and tested against autodiff).
+Inputs outside the workspace give NaN inside jit; use ``check_reachable`` /
+``check_configuration`` at the edges for a clear error.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from fivebar_jax.params import FiveBarParams
+
+
+class KinematicsError(ValueError):
+    """Unreachable point, unassemblable configuration or a configuration near a singularity."""
+
+
+def _e(t):
+    return jnp.stack([jnp.cos(t), jnp.sin(t)], axis=-1)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _triangle_angle(adjacent, opposite, r):
+    """Angle at a vertex between sides ``adjacent`` and ``r`` of a triangle with third side
+    ``opposite`` (law of cosines, via atan2 for accuracy); NaN if the triangle cannot close."""
+    c = (adjacent**2 + r**2 - opposite**2) / (2.0 * adjacent * r)
+    return jnp.arctan2(jnp.sqrt(1.0 - c * c), c)
+
+
+def base_points(p: FiveBarParams):
+    """A (motor of link 5) and B (motor of link 2), each (2,)."""
+    zero = jnp.zeros_like(p.lengths[0])
+    return jnp.stack([zero, zero]), jnp.stack([p.lengths[0], zero])
+
+
+def inverse_kinematics(p: FiveBarParams, xy, mode=None):
+    """End-effector position P (..., 2) [m] -> actuated angles (theta2, theta5) (..., 2).
+
+    ``mode`` = (sign for leg 2, sign for leg 5), the sign of cross(P - base, knee - base);
+    default ``p.working_mode`` (the paper's elbows-out (-1, +1)). Angles are continuous for P
+    above the base line.
+    """
+    s2, s5 = p.working_mode if mode is None else mode
+    l2, l3, l4, l5 = (p.lengths[i] for i in range(1, 5))
+    a, b = base_points(p)
+    d2, d5 = xy - b, xy - a
+    r2, r5 = jnp.linalg.norm(d2, axis=-1), jnp.linalg.norm(d5, axis=-1)
+    th2 = jnp.arctan2(d2[..., 1], d2[..., 0]) + s2 * _triangle_angle(l2, l3, r2)
+    th5 = jnp.arctan2(d5[..., 1], d5[..., 0]) + s5 * _triangle_angle(l5, l4, r5)
+    return jnp.stack([th2, th5], axis=-1)
+
+
+def knee_points(p: FiveBarParams, th):
+    """C (tip of link 2) and D (tip of link 5), each (..., 2)."""
+    a, b = base_points(p)
+    return b + p.lengths[1] * _e(th[..., 0]), a + p.lengths[4] * _e(th[..., 1])
+
+
+def passive_angles(p: FiveBarParams, th, assembly=None):
+    """Actuated angles (..., 2) -> passive angles (theta3, theta4) (..., 2).
+
+    ``assembly`` = sign of cross(C - D, P - D); default ``p.assembly_mode`` (paper: +1, P
+    above the line D->C). NaN where the loop cannot be assembled (|C - D| > L3 + L4).
+    """
+    sigma = p.assembly_mode if assembly is None else assembly
+    l3, l4 = p.lengths[2], p.lengths[3]
+    c, d = knee_points(p, th)
+    dc = c - d
+    r = jnp.linalg.norm(dc, axis=-1)
+    th4 = jnp.arctan2(dc[..., 1], dc[..., 0]) + sigma * _triangle_angle(l4, l3, r)
+    pp = d + l4 * _e(th4)
+    th3 = jnp.arctan2(pp[..., 1] - c[..., 1], pp[..., 0] - c[..., 0])
+    return jnp.stack([th3, th4], axis=-1)
+
+
+def forward_kinematics(p: FiveBarParams, th, assembly=None):
+    """Actuated angles (..., 2) -> end-effector position P (..., 2) [m]."""
+    th34 = passive_angles(p, th, assembly)
+    _, d = knee_points(p, th)
+    return d + p.lengths[3] * _e(th34[..., 1])
+
+
+def link_angles(p: FiveBarParams, th, assembly=None):
+    """(theta2, theta3, theta4, theta5), each (...,)."""
+    th34 = passive_angles(p, th, assembly)
+    return th[..., 0], th34[..., 0], th34[..., 1], th[..., 1]
+
+
+def passive_jacobian(p: FiveBarParams, th, assembly=None):
+    """d(theta3, theta4)/d(theta2, theta5), (..., 2, 2): passive rates = Jp @ omega."""
+    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    l2, l3, l4, l5 = p.lengths[1], p.lengths[2], p.lengths[3], p.lengths[4]
+    s34 = jnp.sin(t3 - t4)
+    row3 = jnp.stack([l2 * jnp.sin(t4 - t2), -l5 * jnp.sin(t4 - t5)], -1) / (l3 * s34)[..., None]
+    row4 = jnp.stack([l2 * jnp.sin(t3 - t2), -l5 * jnp.sin(t3 - t5)], -1) / (l4 * s34)[..., None]
+    return jnp.stack([row3, row4], axis=-2)
+
+
+def passive_rates(p: FiveBarParams, th, w, assembly=None):
+    """(omega3, omega4) (..., 2) from actuated angles and rates (..., 2)."""
+    return jnp.einsum("...ij,...j->...i", passive_jacobian(p, th, assembly), w)
+
+
+def jacobian(p: FiveBarParams, th, assembly=None):
+    """J (..., 2, 2) with V_P = J @ omega."""
+    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    l2, l5 = p.lengths[1], p.lengths[4]
+    k2 = l2 * jnp.sin(t3 - t2) / jnp.sin(t4 - t3)
+    k5 = l5 * jnp.sin(t4 - t5) / jnp.sin(t4 - t3)
+    row_x = jnp.stack([k2 * jnp.sin(t4), -k5 * jnp.sin(t3)], -1)
+    row_y = jnp.stack([-k2 * jnp.cos(t4), k5 * jnp.cos(t3)], -1)
+    return jnp.stack([row_x, row_y], axis=-2)
+
+
+def inverse_jacobian(p: FiveBarParams, th, assembly=None):
+    """J^-1 (..., 2, 2) with omega = J^-1 @ V_P (the paper's eq. 21, re-derived)."""
+    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    l2, l5 = p.lengths[1], p.lengths[4]
+    row2 = _e(t3) / (l2 * jnp.sin(t3 - t2))[..., None]
+    row5 = _e(t4) / (l5 * jnp.sin(t4 - t5))[..., None]
+    return jnp.stack([row2, row5], axis=-2)
+
+
+def passive_acceleration_bias(p: FiveBarParams, th, w, assembly=None):
+    """Velocity-product part of the passive accelerations, (..., 2):
+    (alpha3, alpha4) = Jp @ alpha + bias."""
+    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    l2, l3, l4, l5 = (p.lengths[i] for i in range(1, 5))
+    w3, w4 = jnp.moveaxis(passive_rates(p, th, w, assembly), -1, 0)
+    w2, w5 = w[..., 0], w[..., 1]
+    c = jnp.cos
+    b3 = (l2 * w2**2 * c(t2 - t4) + l3 * w3**2 * c(t3 - t4) - l5 * w5**2 * c(t5 - t4)
+          - l4 * w4**2) / (l3 * jnp.sin(t4 - t3))
+    b4 = (l5 * w5**2 * c(t5 - t3) + l4 * w4**2 * c(t4 - t3) - l2 * w2**2 * c(t2 - t3)
+          - l3 * w3**2) / (l4 * jnp.sin(t3 - t4))
+    return jnp.stack([b3, b4], axis=-1)
+
+
+def end_effector_velocity(p: FiveBarParams, th, w, assembly=None):
+    """V_P (..., 2) [m/s]."""
+    return jnp.einsum("...ij,...j->...i", jacobian(p, th, assembly), w)
+
+
+def end_effector_acceleration(p: FiveBarParams, th, w, alpha, assembly=None):
+    """A_P (..., 2) [m/s^2] from actuated angles, rates and accelerations."""
+    t2, t3, _, _ = link_angles(p, th, assembly)
+    l2, l3 = p.lengths[1], p.lengths[2]
+    w3 = passive_rates(p, th, w, assembly)[..., 0]
+    a3 = (jnp.einsum("...j,...j->...", passive_jacobian(p, th, assembly)[..., 0, :], alpha)
+          + passive_acceleration_bias(p, th, w, assembly)[..., 0])
+    e2, e3 = _e(t2), _e(t3)
+    n2, n3 = _perp(e2), _perp(e3)
+    return (l2 * (alpha[..., 0:1] * n2 - w[..., 0:1] ** 2 * e2)
+            + l3 * (a3[..., None] * n3 - w3[..., None] ** 2 * e3))
+
+
+def _perp(e):
+    return jnp.stack([-e[..., 1], e[..., 0]], axis=-1)
+
+
+def inverse_velocity_kinematics(p: FiveBarParams, xy, vxy, mode=None):
+    """(theta, omega) (..., 2) each, from P and V_P."""
+    th = inverse_kinematics(p, xy, mode)
+    return th, jnp.einsum("...ij,...j->...i", inverse_jacobian(p, th), vxy)
+
+
+def inverse_acceleration_kinematics(p: FiveBarParams, xy, vxy, axy, mode=None):
+    """(theta, omega, alpha) (..., 2) each, from P, V_P and A_P of the end effector.
+
+    alpha = J^-1 (A_P - dJ/dt omega) written out per leg (the paper's eqs. 44-45 drop the
+    derivative of J^-1; this is re-derived):
+      alpha2 = (A_P . e3 + L2 w2^2 cos(t3 - t2) + L3 w3^2) / (L2 sin(t3 - t2)), same for leg 5.
+    The passive rates come from V_P directly, so the result does not depend on the assembly mode.
+    """
+    th = inverse_kinematics(p, xy, mode)
+    l2, l3, l4, l5 = (p.lengths[i] for i in range(1, 5))
+    c, d = knee_points(p, th)
+    e2, e5 = _e(th[..., 0]), _e(th[..., 1])
+    e3 = (xy - c) / l3
+    e4 = (xy - d) / l4
+    s32 = _cross(e2, e3)  # sin(t3 - t2)
+    s45 = _cross(e5, e4)  # sin(t4 - t5)
+    w2 = _dot(e3, vxy) / (l2 * s32)
+    w5 = _dot(e4, vxy) / (l5 * s45)
+    w3 = _dot(e2, vxy) / (l3 * -s32)
+    w4 = _dot(e5, vxy) / (l4 * -s45)
+    a2 = (_dot(axy, e3) + l2 * w2**2 * _dot(e2, e3) + l3 * w3**2) / (l2 * s32)
+    a5 = (_dot(axy, e4) + l5 * w5**2 * _dot(e5, e4) + l4 * w4**2) / (l5 * s45)
+    return th, jnp.stack([w2, w5], -1), jnp.stack([a2, a5], -1)
+
+
+class Singularity(NamedTuple):
+    """Distances from the two kinds of singularity, each (...,) in [0, 1].
+
+    type1: min(|sin(t3 - t2)|, |sin(t4 - t5)|): a leg fully stretched or folded
+           (serial singularity; J^-1 blows up, the end effector loses a direction).
+    type2: |sin(t3 - t4)|: links 3 and 4 aligned (parallel singularity; J blows up, the
+           actuators lose control of the end effector).
+    """
+
+    type1: jnp.ndarray
+    type2: jnp.ndarray
+
+
+def singularity_measures(p: FiveBarParams, th, assembly=None) -> Singularity:
+    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    t1 = jnp.minimum(jnp.abs(jnp.sin(t3 - t2)), jnp.abs(jnp.sin(t4 - t5)))
+    return Singularity(type1=t1, type2=jnp.abs(jnp.sin(t3 - t4)))
+
+
+def reachability_margin(p: FiveBarParams, xy):
+    """Signed margin [m] of P inside both legs' annuli, (...,): > 0 reachable, < 0 not.
+
+    Leg 2 reaches |P - B| in [|L2 - L3|, L2 + L3]; leg 5 reaches |P - A| in [|L5 - L4|, L5 + L4].
+    """
+    l2, l3, l4, l5 = (p.lengths[i] for i in range(1, 5))
+    a, b = base_points(p)
+    r2 = jnp.linalg.norm(xy - b, axis=-1)
+    r5 = jnp.linalg.norm(xy - a, axis=-1)
+    return jnp.min(jnp.stack([l2 + l3 - r2, r2 - jnp.abs(l2 - l3),
+                              l5 + l4 - r5, r5 - jnp.abs(l5 - l4)], -1), axis=-1)
+
+
+DEFAULT_SINGULARITY_MARGIN = 0.05  # |sin| below which a configuration counts as near-singular
+
+
+def check_reachable(p: FiveBarParams, xy, margin: float = 0.0) -> None:
+    """Raise KinematicsError naming the first point that is outside the workspace."""
+    m = np.asarray(reachability_margin(p, jnp.asarray(xy)))
+    xy = np.asarray(xy).reshape(-1, 2)
+    bad = np.flatnonzero(~(m.reshape(-1) > margin))
+    if bad.size:
+        i = int(bad[0])
+        raise KinematicsError(
+            f"unreachable point P = ({xy[i, 0]:.4f}, {xy[i, 1]:.4f}) m "
+            f"({bad.size} of {m.size} points outside the workspace by margin {margin} m)")
+
+
+def check_configuration(p: FiveBarParams, th, margin: float = DEFAULT_SINGULARITY_MARGIN,
+                        assembly=None) -> None:
+    """Raise KinematicsError if any configuration (..., 2) is unassemblable or near-singular."""
+    th_np = np.asarray(th).reshape(-1, 2)
+    s = singularity_measures(p, jnp.asarray(th_np), assembly)
+    t1, t2 = np.asarray(s.type1), np.asarray(s.type2)
+    nan = np.flatnonzero(~np.isfinite(t1) | ~np.isfinite(t2))
+    if nan.size:
+        i = int(nan[0])
+        raise KinematicsError(
+            f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad cannot be "
+            "assembled (|C - D| > L3 + L4 or a NaN input)")
+    for name, val, what in (("type 1", t1, "a leg stretched or folded"),
+                            ("type 2", t2, "links 3 and 4 aligned")):
+        bad = np.flatnonzero(val < margin)
+        if bad.size:
+            i = int(bad[0])
+            raise KinematicsError(
+                f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad is near a "
+                f"{name} singularity ({what}: measure {val[i]:.3g} < margin {margin})")

@@ -1,0 +1,1 @@
+"""Identification (placeholder for the mapping test)."""
