@@ -21,12 +21,12 @@ The C runtime (export/) implements exactly this sequence; the parity tests hold 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fivebar_jax.dynamics import inverse_dynamics
 from fivebar_jax.params import FiveBarParams, _pytree_dataclass, _static
@@ -57,6 +57,22 @@ class Gains:
     def to_dict(self) -> dict:
         return {k: [float(x) for x in jnp.broadcast_to(getattr(self, k), (2,))]
                 for k in ("kp", "kv", "ki")}
+
+
+def validate_gains(gains: Gains) -> Gains:
+    """Raise ValueError unless every gain is finite, of shape (2,) (or scalar), kp, kv > 0 and
+    ki >= 0; return ``gains``. (The stable region's finer checks live in ``stability``.)"""
+    for name in ("kp", "kv", "ki"):
+        v = np.asarray(getattr(gains, name), dtype=float)
+        if v.shape not in ((), (2,)):
+            raise ValueError(f"gains.{name}: expected 2 values (joint 2, joint 5), got shape "
+                             f"{v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"gains.{name}: contains NaN or inf: {v.tolist()}")
+        if np.any(v < 0) or (name != "ki" and np.any(v == 0)):
+            raise ValueError(f"gains.{name}: must be {'>= 0' if name == 'ki' else '> 0'}, "
+                             f"got {v.tolist()}")
+    return gains
 
 
 @_pytree_dataclass
@@ -97,8 +113,6 @@ class ControllerConfig:
             return 0.0
         return math.exp(-2.0 * math.pi * self.velocity_cutoff_hz * self.dt)
 
-    def replace(self, **changes) -> "ControllerConfig":
-        return dataclasses.replace(self, **changes)
 
 
 @_pytree_dataclass

@@ -267,11 +267,13 @@ def check_configuration(p: FiveBarParams, th, margin: float = DEFAULT_SINGULARIT
         raise KinematicsError(
             f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad cannot be "
             "assembled (|C - D| > L3 + L4 or a NaN input)")
-    for name, val, what in (("type 1", t1, "a leg stretched or folded"),
-                            ("type 2", t2, "links 3 and 4 aligned")):
-        bad = np.flatnonzero(val < margin)
-        if bad.size:
-            i = int(bad[0])
-            raise KinematicsError(
-                f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad is near a "
-                f"{name} singularity ({what}: measure {val[i]:.3g} < margin {margin})")
+    near = (t1 < margin) | (t2 < margin)
+    if np.any(near):
+        i = int(np.flatnonzero(near)[0])
+        kinds = [f"{name} singularity ({what}: measure {val[i]:.3g} < margin {margin})"
+                 for name, val, what in (("type 1", t1, "a leg stretched or folded"),
+                                         ("type 2", t2, "links 3 and 4 aligned"))
+                 if val[i] < margin]
+        raise KinematicsError(
+            f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad is near a "
+            + " and a ".join(kinds))

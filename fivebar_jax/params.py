@@ -37,7 +37,10 @@ class ParamsError(ValueError):
 
 
 def _pytree_dataclass(cls):
-    """Frozen dataclass registered as a pytree; fields with metadata static=True are aux data."""
+    """Frozen dataclass registered as a pytree; fields with metadata static=True are aux data.
+    Adds ``replace(**changes)`` (dataclasses.replace) to the class."""
+    if "replace" not in cls.__dict__:
+        cls.replace = lambda self, **changes: dataclasses.replace(self, **changes)
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
     data = [f.name for f in fields if not f.metadata.get("static", False)]
@@ -153,9 +156,6 @@ class FiveBarParams:
                 coulomb=jnp.array([0.040, 0.035]),
             )
         )
-
-    def replace(self, **changes) -> "FiveBarParams":
-        return dataclasses.replace(self, **changes)
 
     def astype(self, dtype) -> "FiveBarParams":
         """All array leaves cast to ``dtype`` (e.g. jnp.float32 for batched accelerator runs)."""

@@ -1,0 +1,157 @@
+"""Dynamics: closed form vs the paper's method with JAX Jacobians vs an independent
+Lagrangian, energy balance of the integrated plant, friction."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fivebar_jax as fb
+from fivebar_jax import dynamics as dyn
+from fivebar_jax import kinematics as kin
+from fivebar_jax.actuators import friction_torque
+from fivebar_jax.plants.analytic import AnalyticPlant
+
+PAPER = fb.FiveBarParams.paper()
+
+
+def rich_params():
+    """Paper robot with armature, payload and off-axis centres of mass (exercises every term)."""
+    p = fb.FiveBarParams.virtual_robot()
+    return p.replace(com_angle=jnp.array([0.1, -0.2, 0.15, -0.05]), payload_mass=jnp.array(0.3))
+
+
+def random_states(p, n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = jnp.asarray(np.column_stack([rng.uniform(0.0, 0.15, 4 * n), rng.uniform(0.28, 0.42,
+                                                                                   4 * n)]))
+    th = kin.inverse_kinematics(p, xy)
+    s = kin.singularity_measures(p, th)
+    th = th[np.asarray((s.type1 > 0.1) & (s.type2 > 0.1))][:n]
+    assert th.shape[0] == n
+    return th, jnp.asarray(rng.normal(size=(n, 2))), jnp.asarray(rng.normal(size=(n, 2)))
+
+
+def _rel(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+
+def lagrangian_terms(p, th, w):
+    """M, C w, g from the Lagrangian T - V, where T sums 1/2 m v^2 + 1/2 I w^2 of each body
+    with velocities from jvp of body_poses (no link Jacobian formulas involved)."""
+    m, inertia = dyn._body_inertia(p)
+    weights = jnp.stack([m, m, inertia], -1)  # (5, 3) for (vx, vy, w)
+
+    def kinetic(q, v):
+        vel = jax.jvp(lambda q_: dyn.body_poses(p, q_), (q,), (v,))[1]
+        return 0.5 * jnp.sum(weights * vel**2) + 0.5 * jnp.sum(p.actuators.armature * v**2)
+
+    mass = jax.hessian(kinetic, argnums=1)(th, w)
+    dT_dv_dq = jax.jacfwd(jax.grad(kinetic, argnums=1), argnums=0)(th, w)
+    cw = dT_dv_dq @ w - jax.grad(kinetic, argnums=0)(th, w)
+    g = jax.grad(lambda q: dyn.potential_energy(p, q))(th)
+    return mass, cw, g
+
+
+@pytest.mark.parametrize("params", [PAPER, rich_params()], ids=["paper", "armature+payload"])
+def test_closed_form_matches_paper_method_and_lagrangian(params):
+    th, w, _ = random_states(params)
+    closed = dyn.dynamics_terms(params, th, w)
+    paper_method = dyn.dynamics_terms(params, th, w, method="autodiff")
+    lagrange = jax.vmap(lambda q, v: lagrangian_terms(params, q, v))(th, w)
+    for name, a, b, c in zip(("M", "Cw", "g"), closed, paper_method, lagrange):
+        assert _rel(a, b) < 1e-10, name
+        assert _rel(a, c) < 1e-10, name
+
+
+def test_mass_matrix_is_symmetric_positive_and_includes_armature():
+    p = rich_params()
+    th, _, _ = random_states(p, n=100)
+    m = dyn.mass_matrix(p, th)
+    assert _rel(m, jnp.swapaxes(m, -1, -2)) < 1e-14
+    assert bool(jnp.all(jnp.linalg.eigvalsh(m) > 0))
+    m0 = dyn.mass_matrix(p.replace(actuators=p.actuators.replace(armature=jnp.zeros(2))), th)
+    np.testing.assert_allclose(m - m0, jnp.broadcast_to(jnp.diag(p.actuators.armature), m.shape),
+                               atol=1e-15)
+
+
+def test_forward_dynamics_inverts_inverse_dynamics():
+    p = rich_params()
+    th, w, a = random_states(p, n=100)
+    tau = fb.inverse_dynamics(p, th, w, a)
+    assert _rel(fb.forward_dynamics(p, th, w, tau), a) < 1e-12
+
+
+def _energy(p, th, w):
+    return dyn.kinetic_energy(p, th, w) + dyn.potential_energy(p, th)
+
+
+def _free_motion(p, seconds=2.0, h=1e-4):
+    """Swing about the hanging equilibrium (P below the base: the potential's minimum),
+    which stays clear of singularities; RK4 at h."""
+    from scipy.optimize import minimize
+
+    p = p.replace(working_mode=(1, -1), assembly_mode=-1)
+    guess = np.asarray(kin.inverse_kinematics(p, jnp.array([0.1, -0.35])))
+    rest = minimize(lambda q: float(dyn.potential_energy(p, jnp.asarray(q))), guess).x
+    plant = AnalyticPlant(p, "rk4", substeps=10)
+    th0 = jnp.asarray(rest) + jnp.array([0.3, -0.2])
+    kin.check_configuration(p, th0)
+    state = plant.init(th0, jnp.array([1.0, 0.5]))
+
+    def step(s, _):
+        s = plant.step(s, jnp.zeros(2), 10 * h)
+        return s, (_energy(p, *s), dyn.kinetic_energy(p, *s))
+
+    _, (energies, kinetic) = jax.lax.scan(step, state, None,
+                                          length=int(round(seconds / (10 * h))))
+    return _energy(p, *state), energies, kinetic
+
+
+def test_energy_is_conserved_without_friction_and_torque():
+    p = rich_params().replace(actuators=rich_params().actuators.replace(
+        viscous=jnp.zeros(2), coulomb=jnp.zeros(2)))
+    e0, energies, kinetic = _free_motion(p)
+    assert float(jnp.max(kinetic)) > 1e-2  # it really swings: energy is exchanged
+    assert float(jnp.max(jnp.abs(energies - e0))) / abs(float(e0)) < 1e-6
+
+
+def test_energy_decreases_monotonically_with_viscous_friction():
+    p = rich_params().replace(actuators=rich_params().actuators.replace(
+        viscous=jnp.array([0.02, 0.03]), coulomb=jnp.zeros(2)))
+    e0, energies, _ = _free_motion(p)
+    e = jnp.concatenate([jnp.array([e0]), energies])
+    assert bool(jnp.all(jnp.diff(e) < 0))
+    assert float(e[-1]) < float(e0) - 1e-3
+
+
+def test_friction_opposes_motion_and_matches_its_formula():
+    a = fb.FiveBarParams.virtual_robot().actuators.replace(stribeck_static=jnp.array([0.02,
+                                                                                      0.01]))
+    w = jnp.array([[0.5, -0.2], [-1.0, 0.0], [1e-4, -3.0]])
+    tau = friction_torque(a, w)
+    assert bool(jnp.all(tau * w >= 0))
+    s = a.coulomb + a.stribeck_static * jnp.exp(-(w / a.stribeck_velocity) ** 2)
+    np.testing.assert_allclose(tau, a.viscous * w + s * jnp.tanh(w / a.coulomb_smoothing),
+                               rtol=1e-15)
+    # at speed well above the Stribeck velocity it is viscous + Coulomb
+    fast = friction_torque(a, jnp.array([2.0, -2.0]))
+    np.testing.assert_allclose(fast, a.viscous * jnp.array([2.0, -2.0])
+                               + a.coulomb * jnp.array([1.0, -1.0]), rtol=1e-9)
+
+
+def test_inverse_dynamics_includes_friction_of_params():
+    p = fb.FiveBarParams.virtual_robot()
+    th, w, a = random_states(p, n=20)
+    m, cw, g = fb.dynamics_terms(p, th, w)
+    diff = fb.inverse_dynamics(p, th, w, a) - (jnp.einsum("nij,nj->ni", m, a) + cw + g)
+    np.testing.assert_allclose(diff, friction_torque(p.actuators, w), rtol=1e-12)
+
+
+def test_float32_dynamics():
+    p32 = rich_params().astype(jnp.float32)
+    th, w, a = random_states(rich_params(), n=50)
+    tau32 = fb.inverse_dynamics(p32, th.astype(jnp.float32), w.astype(jnp.float32),
+                                a.astype(jnp.float32))
+    assert tau32.dtype == jnp.float32
+    assert _rel(tau32, fb.inverse_dynamics(rich_params(), th, w, a)) < 1e-4
