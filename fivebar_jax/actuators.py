@@ -5,14 +5,13 @@ All functions take ``ActuatorParams`` and broadcast over (..., 2) = (joint 2, jo
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
+from fivebar_jax.closed_form import array_namespace
 from fivebar_jax.params import ActuatorParams
 
 
 def smooth_sign(a: ActuatorParams, w):
     """tanh(omega / coulomb_smoothing): a differentiable sign(omega), (..., 2)."""
-    return jnp.tanh(w / a.coulomb_smoothing)
+    return array_namespace(w).tanh(w / a.coulomb_smoothing)
 
 
 def friction_torque(a: ActuatorParams, w):
@@ -22,10 +21,11 @@ def friction_torque(a: ActuatorParams, w):
             * tanh(w / coulomb_smoothing)
     With stribeck_static = 0 (the default) this is viscous plus smoothed Coulomb friction.
     """
-    breakaway = a.coulomb + a.stribeck_static * jnp.exp(-((w / a.stribeck_velocity) ** 2))
+    xp = array_namespace(w)
+    breakaway = a.coulomb + a.stribeck_static * xp.exp(-((w / a.stribeck_velocity) ** 2))
     return a.viscous * w + breakaway * smooth_sign(a, w)
 
 
 def friction_power(a: ActuatorParams, w):
     """Power [W] dissipated by friction, (...,): sum over joints of tau_f * w (always >= 0)."""
-    return jnp.sum(friction_torque(a, w) * w, axis=-1)
+    return (friction_torque(a, w) * w).sum(axis=-1)

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from fivebar_jax import closed_form as cf
 from fivebar_jax.params import FiveBarParams
 
 
@@ -37,6 +38,10 @@ def _cross(a, b):
 
 def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _perp(e):
+    return jnp.stack([-e[..., 1], e[..., 0]], axis=-1)
 
 
 def _triangle_angle(adjacent, opposite, r):
@@ -75,28 +80,49 @@ def knee_points(p: FiveBarParams, th):
     return b + p.lengths[1] * _e(th[..., 0]), a + p.lengths[4] * _e(th[..., 1])
 
 
-def passive_angles(p: FiveBarParams, th, assembly=None):
-    """Actuated angles (..., 2) -> passive angles (theta3, theta4) (..., 2).
+def _unpack(x):
+    return (x[..., 0], x[..., 1])
+
+
+def _pack(v):
+    return jnp.stack(v, axis=-1)
+
+
+def _lengths(p):
+    return tuple(p.lengths[i] for i in range(5))
+
+
+def _directions(p, th, assembly=None):
+    """(e2, e3, e4, e5) as component tuples (see ``closed_form.directions``)."""
+    sigma = p.assembly_mode if assembly is None else assembly
+    e2 = (jnp.cos(th[..., 0]), jnp.sin(th[..., 0]))
+    e5 = (jnp.cos(th[..., 1]), jnp.sin(th[..., 1]))
+    e3, e4 = cf.directions(_lengths(p), sigma, e2, e5)
+    return e2, e3, e4, e5
+
+
+def link_directions(p: FiveBarParams, th, assembly=None):
+    """Unit vectors along links 2, 3, 4, 5: (e2, e3, e4, e5), each (..., 2).
 
     ``assembly`` = sign of cross(C - D, P - D); default ``p.assembly_mode`` (paper: +1, P
     above the line D->C). NaN where the loop cannot be assembled (|C - D| > L3 + L4).
     """
-    sigma = p.assembly_mode if assembly is None else assembly
-    l3, l4 = p.lengths[2], p.lengths[3]
-    c, d = knee_points(p, th)
-    dc = c - d
-    r = jnp.linalg.norm(dc, axis=-1)
-    th4 = jnp.arctan2(dc[..., 1], dc[..., 0]) + sigma * _triangle_angle(l4, l3, r)
-    pp = d + l4 * _e(th4)
-    th3 = jnp.arctan2(pp[..., 1] - c[..., 1], pp[..., 0] - c[..., 0])
-    return jnp.stack([th3, th4], axis=-1)
+    return tuple(_pack(e) for e in _directions(p, th, assembly))
+
+
+def passive_angles(p: FiveBarParams, th, assembly=None):
+    """Actuated angles (..., 2) -> passive angles (theta3, theta4) (..., 2) (see
+    ``link_directions`` for the assembly mode)."""
+    _, e3, e4, _ = link_directions(p, th, assembly)
+    return jnp.stack([jnp.arctan2(e3[..., 1], e3[..., 0]), jnp.arctan2(e4[..., 1], e4[..., 0])],
+                     axis=-1)
 
 
 def forward_kinematics(p: FiveBarParams, th, assembly=None):
     """Actuated angles (..., 2) -> end-effector position P (..., 2) [m]."""
-    th34 = passive_angles(p, th, assembly)
+    _, _, e4, _ = link_directions(p, th, assembly)
     _, d = knee_points(p, th)
-    return d + p.lengths[3] * _e(th34[..., 1])
+    return d + p.lengths[3] * e4
 
 
 def link_angles(p: FiveBarParams, th, assembly=None):
@@ -105,82 +131,73 @@ def link_angles(p: FiveBarParams, th, assembly=None):
     return th[..., 0], th34[..., 0], th34[..., 1], th[..., 1]
 
 
+def _mat2(a00, a01, a10, a11):
+    return jnp.stack([jnp.stack([a00, a01], -1), jnp.stack([a10, a11], -1)], -2)
+
+
+def matvec2(m, v):
+    """m @ v for (..., 2, 2) and (..., 2), written out (no dot kernel inside fused loops)."""
+    return jnp.stack([m[..., 0, 0] * v[..., 0] + m[..., 0, 1] * v[..., 1],
+                      m[..., 1, 0] * v[..., 0] + m[..., 1, 1] * v[..., 1]], -1)
+
+
 def passive_jacobian(p: FiveBarParams, th, assembly=None):
-    """d(theta3, theta4)/d(theta2, theta5), (..., 2, 2): passive rates = Jp @ omega."""
-    t2, t3, t4, t5 = link_angles(p, th, assembly)
-    l2, l3, l4, l5 = p.lengths[1], p.lengths[2], p.lengths[3], p.lengths[4]
-    s34 = jnp.sin(t3 - t4)
-    row3 = jnp.stack([l2 * jnp.sin(t4 - t2), -l5 * jnp.sin(t4 - t5)], -1) / (l3 * s34)[..., None]
-    row4 = jnp.stack([l2 * jnp.sin(t3 - t2), -l5 * jnp.sin(t3 - t5)], -1) / (l4 * s34)[..., None]
-    return jnp.stack([row3, row4], axis=-2)
+    """d(theta3, theta4)/d(theta2, theta5), (..., 2, 2): passive rates = Jp @ omega
+    (formulas in ``closed_form.passive_jacobian``)."""
+    return _mat2(*cf.passive_jacobian(_lengths(p), *_directions(p, th, assembly)))
 
 
 def passive_rates(p: FiveBarParams, th, w, assembly=None):
     """(omega3, omega4) (..., 2) from actuated angles and rates (..., 2)."""
-    return jnp.einsum("...ij,...j->...i", passive_jacobian(p, th, assembly), w)
+    return matvec2(passive_jacobian(p, th, assembly), w)
 
 
 def jacobian(p: FiveBarParams, th, assembly=None):
     """J (..., 2, 2) with V_P = J @ omega."""
-    t2, t3, t4, t5 = link_angles(p, th, assembly)
-    l2, l5 = p.lengths[1], p.lengths[4]
-    k2 = l2 * jnp.sin(t3 - t2) / jnp.sin(t4 - t3)
-    k5 = l5 * jnp.sin(t4 - t5) / jnp.sin(t4 - t3)
-    row_x = jnp.stack([k2 * jnp.sin(t4), -k5 * jnp.sin(t3)], -1)
-    row_y = jnp.stack([-k2 * jnp.cos(t4), k5 * jnp.cos(t3)], -1)
-    return jnp.stack([row_x, row_y], axis=-2)
+    return _mat2(*cf.jacobian(_lengths(p), *_directions(p, th, assembly)))
 
 
 def inverse_jacobian(p: FiveBarParams, th, assembly=None):
-    """J^-1 (..., 2, 2) with omega = J^-1 @ V_P (the paper's eq. 21, re-derived)."""
-    t2, t3, t4, t5 = link_angles(p, th, assembly)
+    """J^-1 (..., 2, 2) with omega = J^-1 @ V_P (the paper's eq. 21, re-derived):
+    rows e3 / (L2 sin(t3 - t2)) and e4 / (L5 sin(t4 - t5))."""
+    e2, e3, e4, e5 = link_directions(p, th, assembly)
     l2, l5 = p.lengths[1], p.lengths[4]
-    row2 = _e(t3) / (l2 * jnp.sin(t3 - t2))[..., None]
-    row5 = _e(t4) / (l5 * jnp.sin(t4 - t5))[..., None]
+    row2 = e3 / (l2 * _cross(e2, e3))[..., None]
+    row5 = e4 / (l5 * _cross(e5, e4))[..., None]
     return jnp.stack([row2, row5], axis=-2)
 
 
 def passive_acceleration_bias(p: FiveBarParams, th, w, assembly=None):
     """Velocity-product part of the passive accelerations, (..., 2):
     (alpha3, alpha4) = Jp @ alpha + bias."""
-    t2, t3, t4, t5 = link_angles(p, th, assembly)
-    l2, l3, l4, l5 = (p.lengths[i] for i in range(1, 5))
-    w3, w4 = jnp.moveaxis(passive_rates(p, th, w, assembly), -1, 0)
-    w2, w5 = w[..., 0], w[..., 1]
-    c = jnp.cos
-    b3 = (l2 * w2**2 * c(t2 - t4) + l3 * w3**2 * c(t3 - t4) - l5 * w5**2 * c(t5 - t4)
-          - l4 * w4**2) / (l3 * jnp.sin(t4 - t3))
-    b4 = (l5 * w5**2 * c(t5 - t3) + l4 * w4**2 * c(t4 - t3) - l2 * w2**2 * c(t2 - t3)
-          - l3 * w3**2) / (l4 * jnp.sin(t3 - t4))
-    return jnp.stack([b3, b4], axis=-1)
+    e = _directions(p, th, assembly)
+    j00, j01, j10, j11 = cf.passive_jacobian(_lengths(p), *e)
+    w2, w5 = _unpack(w)
+    return _pack(cf.passive_bias(_lengths(p), *e, w2, j00 * w2 + j01 * w5, j10 * w2 + j11 * w5,
+                                 w5))
 
 
 def end_effector_velocity(p: FiveBarParams, th, w, assembly=None):
     """V_P (..., 2) [m/s]."""
-    return jnp.einsum("...ij,...j->...i", jacobian(p, th, assembly), w)
+    return matvec2(jacobian(p, th, assembly), w)
 
 
 def end_effector_acceleration(p: FiveBarParams, th, w, alpha, assembly=None):
     """A_P (..., 2) [m/s^2] from actuated angles, rates and accelerations."""
-    t2, t3, _, _ = link_angles(p, th, assembly)
+    e2, e3, _, _ = link_directions(p, th, assembly)
     l2, l3 = p.lengths[1], p.lengths[2]
-    w3 = passive_rates(p, th, w, assembly)[..., 0]
-    a3 = (jnp.einsum("...j,...j->...", passive_jacobian(p, th, assembly)[..., 0, :], alpha)
-          + passive_acceleration_bias(p, th, w, assembly)[..., 0])
-    e2, e3 = _e(t2), _e(t3)
+    jp = passive_jacobian(p, th, assembly)
+    w3 = matvec2(jp, w)[..., 0]
+    a3 = matvec2(jp, alpha)[..., 0] + passive_acceleration_bias(p, th, w, assembly)[..., 0]
     n2, n3 = _perp(e2), _perp(e3)
     return (l2 * (alpha[..., 0:1] * n2 - w[..., 0:1] ** 2 * e2)
             + l3 * (a3[..., None] * n3 - w3[..., None] ** 2 * e3))
 
 
-def _perp(e):
-    return jnp.stack([-e[..., 1], e[..., 0]], axis=-1)
-
-
 def inverse_velocity_kinematics(p: FiveBarParams, xy, vxy, mode=None):
     """(theta, omega) (..., 2) each, from P and V_P."""
     th = inverse_kinematics(p, xy, mode)
-    return th, jnp.einsum("...ij,...j->...i", inverse_jacobian(p, th), vxy)
+    return th, matvec2(inverse_jacobian(p, th), vxy)
 
 
 def inverse_acceleration_kinematics(p: FiveBarParams, xy, vxy, axy, mode=None):
@@ -222,9 +239,7 @@ class Singularity(NamedTuple):
 
 
 def singularity_measures(p: FiveBarParams, th, assembly=None) -> Singularity:
-    t2, t3, t4, t5 = link_angles(p, th, assembly)
-    t1 = jnp.minimum(jnp.abs(jnp.sin(t3 - t2)), jnp.abs(jnp.sin(t4 - t5)))
-    return Singularity(type1=t1, type2=jnp.abs(jnp.sin(t3 - t4)))
+    return Singularity(*cf.singularity(*_directions(p, th, assembly)))
 
 
 def reachability_margin(p: FiveBarParams, xy):

@@ -74,9 +74,9 @@ def _empty_summary(dtype):
                    failed=jnp.zeros((), bool), ticks=jnp.zeros((), dtype))
 
 
-def _update_summary(s: Summary, plant_params, theta, theta_ref, tau_cmd, tau_sat, tau_applied):
+def _update_summary(s: Summary, geometry, theta, theta_ref, tau_cmd, tau_sat, tau_applied):
     err = theta_ref - theta
-    sing = kin.singularity_measures(plant_params, theta) if plant_params is not None else None
+    sing = kin.singularity_measures(geometry, theta) if geometry is not None else None
     min1 = s.min_type1 if sing is None else jnp.minimum(s.min_type1, sing.type1)
     min2 = s.min_type2 if sing is None else jnp.minimum(s.min_type2, sing.type2)
     bad = (~jnp.all(jnp.isfinite(theta)) | jnp.any(jnp.abs(err) > DIVERGENCE_RAD)
@@ -94,7 +94,8 @@ def _update_summary(s: Summary, plant_params, theta, theta_ref, tau_cmd, tau_sat
 
 
 def rollout(plant, model: FiveBarParams, gains: ctl.Gains, reference, config=None,
-            theta0=None, omega0=None, record: bool = True, geometry: FiveBarParams | None = None):
+            theta0=None, omega0=None, record: bool = True, geometry: FiveBarParams | None = None,
+            singularity_check: bool = True, remat: bool = False):
     """Run the closed loop over the reference's ticks.
 
     plant: any ``plants.base.Plant``; model: the controller's FiveBarParams (may differ from
@@ -102,7 +103,10 @@ def rollout(plant, model: FiveBarParams, gains: ctl.Gains, reference, config=Non
     sampled at the control ticks (e.g. ``Trajectory.reference``); config: ControllerConfig
     (default 1 kHz, quantised encoder); theta0/omega0 (2,): initial plant state (default: on
     the reference at rest). geometry: params used for the singularity checks of the summary
-    (default: the plant's ``params`` if it has them, else ``model``).
+    (default: the plant's ``params`` if it has them, else ``model``); singularity_check=False
+    skips them (the summary's min_type1/min_type2 stay 1; NaN and divergence still count).
+    remat=True checkpoints each tick (``jax.checkpoint``): reverse-mode gradients then store
+    only the carry per tick and recompute the rest.
 
     Returns (trace, summary): trace is a ``Trace`` of (T, 2) arrays (None if record=False),
     summary a ``Summary``.
@@ -111,7 +115,9 @@ def rollout(plant, model: FiveBarParams, gains: ctl.Gains, reference, config=Non
     th_ref, w_ref, a_ref = (jnp.asarray(x) for x in reference)
     theta0 = th_ref[0] if theta0 is None else jnp.asarray(theta0)
     omega0 = jnp.zeros_like(theta0) if omega0 is None else jnp.asarray(omega0)
-    if geometry is None:
+    if not singularity_check:
+        geometry = None
+    elif geometry is None:
         geometry = getattr(plant, "params", model)
     dt = config.dt
 
@@ -136,7 +142,8 @@ def rollout(plant, model: FiveBarParams, gains: ctl.Gains, reference, config=Non
                         tau_cmd=tau_cmd, tau_sat=tau_sat, tau_applied=tau_applied)
         return (plant_state, ctrl_state, summary), out
 
-    (_, _, summary), trace = jax.lax.scan(tick, carry0, (th_ref, w_ref, a_ref))
+    body = jax.checkpoint(tick) if remat else tick
+    (_, _, summary), trace = jax.lax.scan(body, carry0, (th_ref, w_ref, a_ref))
     return trace, summary
 
 

@@ -1,0 +1,159 @@
+/* The controller tick: quantisation, velocity estimate, integral clamp and anti-windup,
+ * saturation, delay, and the safe state (zero torque, latched) on NaN, a lost encoder, over-speed
+ * and a near-singular configuration. */
+#include <string.h>
+
+#include "check.h"
+
+static fb_controller make(const fb_gain_file *gf, double cutoff, int delay)
+{
+    fb_gain_file g = *gf;
+    fb_controller c;
+    g.controller.velocity_cutoff_hz = cutoff;
+    g.controller.delay_ticks = delay;
+    fb_controller_setup(&c, &g);
+    return c;
+}
+
+int main(int argc, char **argv)
+{
+    fb_gain_file gf;
+    const fb_model *m;
+    double th[2], zero[2] = {0, 0};
+    fb_tick_output out;
+    int i, j;
+    if (argc < 2) return 2;
+    gf = load_or_die(argv[1]);
+    m = &gf.model;
+    random_configuration(m, th);
+
+    /* quantisation: the nearest count, idempotent */
+    for (i = 0; i < 1000; ++i) {
+        double x[2] = {uniform(-4, 4), uniform(-4, 4)}, q1[2], q2[2];
+        fb_quantize(m, x, q1);
+        fb_quantize(m, q1, q2);
+        for (j = 0; j < 2; ++j) {
+            double q = 2.0 * FB_PI / m->act.encoder_counts[j];
+            double counts = q1[j] / q;
+            CHECK(fabs(counts - nearbyint(counts)) < 1e-6, "a whole count: %.9f", counts);
+            CHECK(fabs(q1[j] - x[j]) <= 0.5 * q * (1 + 1e-9), "nearest count");
+            CHECK_CLOSE(q2[j], q1[j], 4e-16 * fabs(q1[j]), "idempotent");
+        }
+    }
+
+    /* velocity: raw differences, and the low-pass a w + (1 - a) raw */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        double th1[2] = {th[0] + 1e-3, th[1] - 2e-3};
+        fb_controller_init(&c, th);
+        fb_controller_tick(&c, th1, 1, th1, zero, zero, &out);
+        {
+            double th0m[2], th1m[2];
+            fb_quantize(m, th, th0m);
+            fb_quantize(m, th1, th1m);
+            for (j = 0; j < 2; ++j)
+                CHECK_CLOSE(out.omega[j], (th1m[j] - th0m[j]) / c.dt, 1e-12, "raw velocity");
+        }
+        c = make(&gf, 50.0, 0);
+        fb_controller_init(&c, th);
+        fb_controller_tick(&c, th1, 1, th1, zero, zero, &out);
+        {
+            double a = exp(-2.0 * FB_PI * 50.0 * c.dt), raw0, th0m[2];
+            fb_quantize(m, th, th0m);
+            raw0 = (out.theta_m[0] - th0m[0]) / c.dt;
+            CHECK_CLOSE(out.omega[0], (1.0 - a) * raw0, 1e-12, "filtered velocity from rest");
+        }
+    }
+
+    /* integral: e dt, clamped; held while the last command saturated in the direction of e */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        fb_controller_state s;
+        double ref[2] = {th[0] + 0.01, th[1] - 0.01}, thm[2];
+        fb_quantize(m, th, thm);
+        memset(&s, 0, sizeof s);
+        memcpy(s.theta_prev, thm, sizeof thm);
+        fb_controller_step(&c, &s, thm, ref, zero, zero, &out);
+        CHECK_CLOSE(out.int_e[0], (ref[0] - thm[0]) * c.dt, 1e-18, "integral e dt");
+        s.int_e[0] = c.config.integral_limit;
+        s.int_e[1] = -c.config.integral_limit;
+        s.tau_cmd_prev[0] = s.tau_sat_prev[0] = 0.1;
+        s.tau_cmd_prev[1] = s.tau_sat_prev[1] = -0.1;
+        fb_controller_step(&c, &s, thm, ref, zero, zero, &out);
+        CHECK(out.int_e[0] == c.config.integral_limit && out.int_e[1] == -c.config.integral_limit,
+              "clamped at +-integral_limit: %g %g", out.int_e[0], out.int_e[1]);
+        /* wound: tau_cmd_prev != tau_sat_prev and tau_cmd_prev e > 0 -> held */
+        s.int_e[0] = 0.01;
+        s.int_e[1] = 0.01;
+        s.tau_cmd_prev[0] = 5.0;   s.tau_sat_prev[0] = 1.7;  /* e0 > 0, same sign: hold */
+        s.tau_cmd_prev[1] = 5.0;   s.tau_sat_prev[1] = 1.7;  /* e1 < 0, opposite: integrate */
+        fb_controller_step(&c, &s, thm, ref, zero, zero, &out);
+        CHECK(out.int_e[0] == 0.01, "anti-windup holds: %g", out.int_e[0]);
+        CHECK_CLOSE(out.int_e[1], 0.01 + (ref[1] - thm[1]) * c.dt, 1e-18, "unwinds");
+    }
+
+    /* saturation at the torque limit, and the one-tick delay */
+    {
+        fb_controller c = make(&gf, 0.0, 1);
+        fb_controller_state s;
+        double ref[2] = {th[0] + 2.0, th[1] - 2.0}, thm[2];
+        fb_quantize(m, th, thm);
+        memset(&s, 0, sizeof s);
+        memcpy(s.theta_prev, thm, sizeof thm);
+        s.tau_sat_prev[0] = 0.25;
+        s.tau_sat_prev[1] = -0.5;
+        fb_controller_step(&c, &s, thm, ref, zero, zero, &out);
+        for (j = 0; j < 2; ++j) {
+            CHECK(fabs(out.tau_cmd[j]) > m->act.torque_limit[j], "big error saturates: %g", out.tau_cmd[j]);
+            CHECK(fabs(out.tau_sat[j]) == m->act.torque_limit[j], "clipped at the limit");
+            CHECK(out.tau_sat[j] * out.tau_cmd[j] > 0, "same sign");
+        }
+        CHECK(out.tau_applied[0] == 0.25 && out.tau_applied[1] == -0.5, "delay: previous tau_sat");
+    }
+
+    /* safe state */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        double nan_th[2] = {th[0], NAN}, ref[2] = {th[0] + 0.01, th[1]};
+        fb_fault f;
+        fb_controller_init(&c, th);
+        f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        CHECK(f == FB_FAULT_NONE && out.tau_applied[0] != 0, "normal tick");
+        f = fb_controller_tick(&c, nan_th, 1, ref, zero, zero, &out);
+        CHECK(f == FB_FAULT_NONFINITE, "NaN reading: %s", fb_fault_name(f));
+        CHECK(out.tau_applied[0] == 0 && out.tau_applied[1] == 0, "zero torque");
+        f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        CHECK(f == FB_FAULT_NONFINITE && out.tau_applied[0] == 0 && c.fault_tick == 1, "latched");
+        fb_controller_init(&c, th);
+        CHECK(c.fault == FB_FAULT_NONE, "init clears the fault");
+
+        f = fb_controller_tick(&c, th, 0, ref, zero, zero, &out);
+        CHECK(f == FB_FAULT_ENCODER_LOST && out.tau_applied[0] == 0, "lost encoder");
+
+        fb_controller_init(&c, th);
+        {
+            double nan_ref[2] = {NAN, 0};
+            f = fb_controller_tick(&c, th, 1, nan_ref, zero, zero, &out);
+            CHECK(f == FB_FAULT_NONFINITE, "NaN reference");
+        }
+
+        fb_controller_init(&c, th);
+        {
+            double jump[2] = {th[0] + 0.1, th[1]}; /* 100 rad/s at 1 kHz */
+            f = fb_controller_tick(&c, jump, 1, ref, zero, zero, &out);
+            CHECK(f == FB_FAULT_OVERSPEED && out.tau_applied[0] == 0, "encoder jump: %s", fb_fault_name(f));
+        }
+
+        {
+            /* knees almost together: type 2 below the margin */
+            double xk = 0.5 * m->lengths[0], yk = sqrt(m->lengths[4] * m->lengths[4] - xk * xk);
+            double sing[2];
+            sing[0] = atan2(yk, xk - m->lengths[0]);
+            sing[1] = atan2(yk, xk) + 0.01;
+            fb_controller_init(&c, sing);
+            f = fb_controller_tick(&c, sing, 1, sing, zero, zero, &out);
+            CHECK(f == FB_FAULT_SINGULARITY && out.tau_applied[0] == 0, "near singularity: %s", fb_fault_name(f));
+        }
+    }
+    return check_report("test_control");
+}

@@ -1,0 +1,495 @@
+"""The C runtime against the JAX implementation: CMake build + ctest, torque parity on 100,000
+random states, controller-tick parity over every branch, kinematics/dynamics parity, the
+circle reference, closed-loop parity of fivebar-rt's simulated robot with rollout +
+AnalyticPlant over 10 s, the corpus through fivebar-rt, the generated C header, a sanitizer
+build, and a bounded fuzzing run of the loader.
+
+The runtime is built once per module (Release) into a temporary folder."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fivebar_jax import control as ctl
+from fivebar_jax import dynamics as dyn
+from fivebar_jax import kinematics as kin
+from fivebar_jax import rollout as ro
+from fivebar_jax import trajectories as tr
+from fivebar_jax.actuators import friction_torque
+from fivebar_jax.export import gainfile as gfm
+from fivebar_jax.export import runner
+from fivebar_jax.params import FiveBarParams
+from fivebar_jax.plants.analytic import AnalyticPlant
+
+SRC = runner.runtime_source_dir()
+VALID = SRC / "tests" / "data" / "valid_gains.toml"
+CORPUS = SRC / "tests" / "corpus"
+REL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def build(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rt-release")
+    rt = runner.build_runtime(d)
+    return d, rt
+
+
+@pytest.fixture(scope="module")
+def gain_file():
+    return gfm.read_gain_file(VALID)
+
+
+def test_ctest_passes(build):
+    d, _ = build
+    proc = subprocess.run(["ctest", "--test-dir", str(d), "--output-on-failure"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    assert "100% tests passed" in proc.stdout
+    assert int(re.search(r"out of (\d+)", proc.stdout).group(1)) >= 11
+
+
+# ---- torque parity ---------------------------------------------------------------------------
+
+def _configurations(p, n, rng, margin=0.05):
+    xy = np.column_stack([rng.uniform(-0.06, 0.26, 3 * n), rng.uniform(0.12, 0.44, 3 * n)])
+    th = np.asarray(kin.inverse_kinematics(p, jnp.asarray(xy)))
+    s = kin.singularity_measures(p, jnp.asarray(th))
+    ok = (np.isfinite(th).all(1) & (np.asarray(s.type1) > margin)
+          & (np.asarray(s.type2) > margin))
+    assert ok.sum() >= n
+    return th[ok][:n]
+
+
+def _random_states(p, n, rng):
+    """(theta, omega, theta_ref, omega_ref, alpha_ref, int_e) covering rest (omega = 0),
+    creeping (tanh of the Coulomb term not saturated), moving, small and large errors (hence
+    saturated and unsaturated torques of both signs)."""
+    th = _configurations(p, n, rng)
+    w = rng.uniform(-3, 3, (n, 2)) * rng.choice([0.0, 0.003, 1.0], (n, 1))
+    scale = lambda: 10.0 ** rng.uniform(-6, -0.5, (n, 1))  # noqa: E731
+    thr = th + rng.normal(0, 1, (n, 2)) * scale()
+    wr = w + rng.normal(0, 1, (n, 2)) * scale()
+    ar = rng.uniform(-10, 10, (n, 2))
+    ie = rng.uniform(-0.05, 0.05, (n, 2))
+    return th, w, thr, wr, ar, ie
+
+
+def _term_scale(p, g, th, w, thr, wr, ar, ie):
+    """Sum of the magnitudes of the terms of tau (|M alpha_cmd| + |C w| + |g| + |friction|):
+    the scale against which floating-point error in the sum is measured."""
+    J = [jnp.asarray(x) for x in (th, w)]
+    acmd = ar + np.asarray(g.kp) * (thr - th) + np.asarray(g.kv) * (wr - w) + np.asarray(g.ki) * ie
+    m, cw, grav = (np.asarray(x) for x in dyn.dynamics_terms(p, *J))
+    f = np.asarray(friction_torque(p.actuators, J[1]))
+    return (np.abs(m[..., 0] * acmd[..., :1]) + np.abs(m[..., 1] * acmd[..., 1:]) + np.abs(cw)
+            + np.abs(grav) + np.abs(f))
+
+
+def test_torques_equal_jax_on_100k_random_states(build, gain_file, record_property):
+    _, rt = build
+    p, g = gain_file.params, gain_file.gains
+    rng = np.random.default_rng(20261201)
+    n = 100_000
+    states = _random_states(p, n, rng)
+    tau_j = np.asarray(jax.jit(lambda *a: ctl.ctc_torque(p, g, *a))(
+        *(jnp.asarray(x) for x in states)))
+    sat_j = np.asarray(ctl.saturate(p, jnp.asarray(tau_j)))
+    out = runner.eval_torques(rt, VALID, np.column_stack(states))  # one process call
+    tau_c, sat_c = out[:, :2], out[:, 2:]
+
+    err = np.abs(tau_c - tau_j)
+    scale = _term_scale(p, g, *states)
+    saturated = tau_j != sat_j
+    assert saturated.mean() > 0.02 and (~saturated).mean() > 0.5  # both branches, many times
+    assert (tau_j[saturated] > 0).any() and (tau_j[saturated] < 0).any()
+    # 1e-12 relative to the torque's terms, on every state; ...
+    assert np.all(err <= REL * scale), err.max()
+    # ... 1e-12 relative to the torque itself wherever it is not a cancellation of larger
+    # terms (|tau| at least 1e-3 of its terms), and close to it everywhere
+    clean = np.abs(tau_j) >= 1e-3 * scale
+    assert clean.mean() > 0.99
+    assert np.all(err[clean] <= REL * np.abs(tau_j[clean]))
+    rel = err / np.abs(tau_j)
+    assert np.all(np.abs(sat_c - sat_j) <= REL * scale)
+    record_property("max_rel_to_terms", float((err / scale).max()))
+    record_property("max_rel_to_tau", float(rel.max()))
+    record_property("within_1e-12_of_tau", int((rel <= REL).sum()))
+    print(f"\n100,000 states x 2 joints: max |dtau| {err.max():.3g} N m; max relative to the "
+          f"terms {(err / scale).max():.3g}; relative to tau: max {rel.max():.3g}, "
+          f"{(rel <= REL).sum()} of {rel.size} within 1e-12; {saturated.mean():.1%} saturated")
+
+
+# ---- the controller tick ---------------------------------------------------------------------
+
+def _step_rows(p, cfg, n, rng):
+    th = _configurations(p, n, rng)
+    lim = np.asarray(p.actuators.torque_limit)
+    q = 2 * np.pi / np.asarray(p.actuators.encoder_counts)
+    prev = th - q * np.round(rng.normal(0, 20, (n, 2)))  # up to ~1 rad/s of raw velocity
+    prev = np.asarray(ctl.measure(p, cfg, jnp.asarray(prev)))
+    omega_prev = rng.uniform(-1, 1, (n, 2))
+    int_lim = cfg.integral_limit
+    int_prev = rng.uniform(-int_lim, int_lim, (n, 2))
+    at_clamp = rng.random((n, 2)) < 0.2
+    int_prev[at_clamp] = np.sign(int_prev[at_clamp]) * int_lim * (1 - 1e-6)
+    sign = rng.choice([-1.0, 1.0], (n, 2))
+    wound = rng.random((n, 2)) < 0.5
+    tau_sat_prev = np.where(wound, sign * lim, rng.uniform(-1, 1, (n, 2)))
+    tau_cmd_prev = np.where(wound, sign * (lim + rng.uniform(0.01, 2, (n, 2))), tau_sat_prev)
+    thr = th + rng.normal(0, 1, (n, 2)) * 10.0 ** rng.uniform(-5, -0.5, (n, 1))
+    wr = rng.uniform(-1, 1, (n, 2))
+    ar = rng.uniform(-10, 10, (n, 2))
+    return np.column_stack([th, prev, omega_prev, int_prev, tau_cmd_prev, tau_sat_prev, thr, wr,
+                            ar])
+
+
+def _jax_step(p, g, cfg, rows):
+    c = lambda k: jnp.asarray(rows[:, k:k + 2])  # noqa: E731
+
+    def one(th, prev, om, ie, tc, ts, thr, wr, ar):
+        state = ctl.ControllerState(theta_prev=prev, omega=om, int_e=ie, tau_cmd_prev=tc,
+                                    tau_sat_prev=ts)
+        th_m = ctl.measure(p, cfg, th)
+        new, tau_cmd, tau_sat, tau_app = ctl.controller_step(p, g, cfg, state, th_m, thr, wr, ar)
+        return th_m, new.omega, new.int_e, tau_cmd, tau_sat, tau_app
+
+    out = jax.jit(jax.vmap(one))(*(c(k) for k in range(0, 18, 2)))
+    return dict(zip(("theta_m", "omega", "int_e", "tau_cmd", "tau_sat", "tau_applied"),
+                    (np.asarray(x) for x in out)))
+
+
+@pytest.mark.parametrize("config", [
+    dict(),                                                     # the robot's default
+    dict(velocity_cutoff_hz=80.0, delay_ticks=1, integral_limit=0.02),
+    dict(quantize=False, saturate=False),
+])
+def test_controller_tick_equals_jax_in_every_branch(build, tmp_path, config):
+    _, rt = build
+    p = FiveBarParams.virtual_robot().replace(payload_mass=jnp.array(0.03))
+    gains = ctl.Gains(kp=jnp.array([150.0, 90.0]), kv=jnp.array([40.0, 25.0]),
+                      ki=jnp.array([20.0, 8.0]))
+    cfg = ctl.ControllerConfig(**config)
+    path = tmp_path / "g.toml"
+    gf = gfm.make_gain_file(p, gains, cfg)
+    gfm.write_gain_file(path, gf)
+    gf = gfm.read_gain_file(path)
+    rows = _step_rows(gf.params, gf.config, 20_000, np.random.default_rng(7))
+    want = _jax_step(gf.params, gf.gains, gf.config, rows)
+    got = runner.step_controller(rt, path, rows)
+
+    e = rows[:, 12:14] - want["theta_m"]
+    tc_prev, ts_prev = rows[:, 8:10], rows[:, 10:12]
+    wound = (tc_prev != ts_prev) & (tc_prev * e > 0)
+    clamped = np.abs(want["int_e"]) == cfg.integral_limit
+    saturated = want["tau_cmd"] != want["tau_sat"]
+    # every branch many times (counts of joint-ticks out of 40,000)
+    assert wound.sum() > 4000 and clamped.sum() > 1000 and (~wound & ~clamped).sum() > 10000
+    if cfg.saturate:
+        assert saturated.sum() > 200 and (~saturated).sum() > 10000
+
+    q = 2 * np.pi / np.asarray(gf.params.actuators.encoder_counts)
+    np.testing.assert_allclose(got["theta_m"], want["theta_m"], rtol=0, atol=1e-15)
+    # omega = (theta_m - theta_prev) / dt: one ulp of theta_m is 4e-13 rad/s
+    np.testing.assert_allclose(got["omega"], want["omega"], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got["int_e"], want["int_e"], rtol=1e-12, atol=1e-18)
+    assert np.array_equal(np.abs(got["int_e"]) == cfg.integral_limit, clamped)
+    th_m, om, ie = want["theta_m"], want["omega"], want["int_e"]
+    scale = _term_scale(gf.params, gf.gains, th_m, om, rows[:, 12:14], rows[:, 14:16],
+                        rows[:, 16:18], ie)
+    for key in ("tau_cmd", "tau_sat", "tau_applied"):
+        err = np.abs(got[key] - want[key])
+        # the error of one ulp of omega through kv is within the terms' scale
+        assert np.all(err <= REL * scale + 1e-12 * np.abs(gf.gains.kv) * 0.05), key
+    if cfg.delay_ticks == 1:
+        assert np.array_equal(got["tau_applied"], rows[:, 10:12])
+    if cfg.quantize:
+        counts = got["theta_m"] / q
+        assert np.allclose(counts, np.round(counts), rtol=0, atol=1e-6)
+
+
+# ---- kinematics and dynamics -----------------------------------------------------------------
+
+def test_model_terms_equal_jax(build, gain_file):
+    _, rt = build
+    p = gain_file.params
+    rng = np.random.default_rng(3)
+    n = 10_000
+    th = _configurations(p, n, rng, margin=0.05)
+    w, al = rng.uniform(-3, 3, (n, 2)), rng.uniform(-20, 20, (n, 2))
+    tau = rng.uniform(-1.5, 1.5, (n, 2))
+    xy = np.asarray(kin.forward_kinematics(p, jnp.asarray(th)))
+    vxy, axy = rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(-3, 3, (n, 2))
+    got = runner.model_terms(rt, VALID, np.column_stack([th, w, al, tau, xy, vxy, axy]))
+
+    J = {k: jnp.asarray(v) for k, v in dict(th=th, w=w, al=al, tau=tau, xy=xy, vxy=vxy,
+                                              axy=axy).items()}
+    m, cw, g = dyn.dynamics_terms(p, J["th"], J["w"])
+    s = kin.singularity_measures(p, J["th"])
+    iak = kin.inverse_acceleration_kinematics(p, J["xy"], J["vxy"], J["axy"])
+    flat = lambda a: np.asarray(a).reshape(n, -1)  # noqa: E731
+    want = {
+        ("x", "y"): kin.forward_kinematics(p, J["th"]),
+        ("theta3", "theta4"): kin.passive_angles(p, J["th"]),
+        ("J00", "J01", "J10", "J11"): kin.jacobian(p, J["th"]),
+        ("Ji00", "Ji01", "Ji10", "Ji11"): kin.inverse_jacobian(p, J["th"]),
+        ("Jp00", "Jp01", "Jp10", "Jp11"): kin.passive_jacobian(p, J["th"]),
+        ("type1",): s.type1, ("type2",): s.type2,
+        ("M00", "M01", "M10", "M11"): m, ("Cw2", "Cw5"): cw, ("g2", "g5"): g,
+        ("fric2", "fric5"): friction_torque(p.actuators, J["w"]),
+        ("tau_id2", "tau_id5"): dyn.inverse_dynamics(p, J["th"], J["w"], J["al"]),
+        ("alpha_fd2", "alpha_fd5"): dyn.forward_dynamics(p, J["th"], J["w"], J["tau"]),
+        ("bias3", "bias4"): kin.passive_acceleration_bias(p, J["th"], J["w"]),
+        ("ik2", "ik5"): kin.inverse_kinematics(p, J["xy"]),
+        ("iak_theta2", "iak_theta5"): iak[0], ("iak_omega2", "iak_omega5"): iak[1],
+        ("iak_alpha2", "iak_alpha5"): iak[2],
+        ("q2", "q5"): ctl.quantize(p, J["th"]),
+    }
+    worst = {}
+    for names, ref in want.items():
+        ref = flat(ref)
+        c = np.column_stack([got[k] for k in names])
+        col_scale = np.max(np.abs(ref), axis=0)
+        err = np.abs(c - ref) / np.maximum(np.abs(ref), 1e-3 * col_scale)
+        worst[names[0]] = float(err.max())
+        assert err.max() <= REL, (names, err.max())
+    assert len(worst) == 19
+    print("\nworst relative error per term:", {k: f"{v:.2g}" for k, v in worst.items()})
+
+
+def test_circle_reference_equals_trajectories_circle(build, gain_file):
+    _, rt = build
+    p = gain_file.params
+    proc = subprocess.run([str(rt), "reference", "--gains", str(VALID), "--duration", "10"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    import io
+    data = np.loadtxt(io.StringIO(proc.stdout), delimiter=",", skiprows=1)
+    traj = tr.circle(p, tr.ticks(10.0))
+    assert data.shape == (10_000, 7)
+    # k / 1000 in C; XLA computes arange(n) / 1000 as arange(n) * 0.001 (one ulp apart)
+    np.testing.assert_allclose(data[:, 0], np.asarray(traj.t), rtol=4e-16, atol=0)
+    for k, ref in ((1, traj.theta), (3, traj.omega), (5, traj.alpha)):
+        ref = np.asarray(ref)
+        np.testing.assert_allclose(data[:, k:k + 2], ref, rtol=0,
+                                   atol=REL * max(1.0, np.abs(ref).max()))
+
+
+# ---- closed loop -----------------------------------------------------------------------------
+
+def _jax_rollout(plant_params, model, gains, cfg, reference, integrator, substeps):
+    plant = AnalyticPlant(plant_params, integrator, substeps)
+    return jax.jit(lambda: ro.rollout(plant, model, gains, reference, cfg))()
+
+
+def _c_theta(result):
+    truth = runner.read_csv(result["truth"])
+    return (np.column_stack([truth["theta2"], truth["theta5"]]),
+            runner.read_csv(result["log"]))
+
+
+@pytest.mark.parametrize("variant", ["rk4", "euler+filter+delay+plant"])
+def test_closed_loop_equals_jax_rollout_over_10s(build, tmp_path, variant, record_property):
+    d, _ = build
+    p = FiveBarParams.virtual_robot()
+    if variant == "rk4":
+        cfg, integ, sub, plant_p = ctl.ControllerConfig(quantize=False), "rk4", 1, p
+    else:
+        cfg = ctl.ControllerConfig(quantize=False, velocity_cutoff_hz=100.0, delay_ticks=1)
+        integ, sub = "euler", 4
+        plant_p = p.replace(payload_mass=jnp.array(0.05),
+                            actuators=p.actuators.replace(viscous=jnp.array([0.03, 0.02])))
+    gains = ctl.Gains.paper_hardware()
+    path = tmp_path / "g.toml"
+    gfm.write_gain_file(path, gfm.make_gain_file(p, gains, cfg))
+    gf = gfm.read_gain_file(path)
+    plant_file = None
+    if plant_p is not p:
+        plant_file = tmp_path / "plant.toml"
+        gfm.write_plant_file(plant_file, plant_p)
+        plant_p = gfm.read_plant_file(plant_file)
+    traj = tr.circle(gf.params, tr.ticks(10.0))
+    trace, summary = _jax_rollout(plant_p, gf.params, gf.gains, gf.config, traj.reference,
+                                  integ, sub)
+    assert not bool(summary.failed)
+    worst = {}
+    for name, reference in (("csv", traj.reference), ("c-circle", None)):
+        res = runner.run_simulated(path, 10.0, d, out_dir=tmp_path / name, reference=reference,
+                                   plant_file=plant_file, integrator=integ, substeps=sub,
+                                   fast=True)
+        assert res["returncode"] == 0 and res["fault"] == "none" and res["ticks_run"] == 10_000
+        theta_c, log = _c_theta(res)
+        worst[name] = float(np.abs(theta_c - np.asarray(trace.theta)).max())
+        assert worst[name] <= 1e-9, (name, worst[name])
+        tau_c = np.column_stack([log["tau2"], log["tau5"]])
+        np.testing.assert_allclose(tau_c, np.asarray(trace.tau_applied), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res["tracking"]["max_error_rad"],
+                                   np.asarray(summary.max_error), rtol=1e-6)
+    record_property("max_dtheta", worst)
+    print(f"\nclosed loop ({variant}), 10 s: max |theta_C - theta_JAX| = {worst} rad")
+
+
+def test_quantised_closed_loop_agrees_until_encoder_counts_differ(build, tmp_path):
+    """With the encoder quantised the controller cannot see sub-count differences, and the
+    plant alone grows them (open-loop unstable under gravity, e-folding ~0.3 s): a one-ulp
+    difference between two implementations reaches a count within ~10 s. So: equal to 1e-9
+    over the first 6 s, and the same tracking statistics over 10 s."""
+    d, _ = build
+    gf = gfm.read_gain_file(VALID)
+    assert gf.config.quantize
+    traj = tr.circle(gf.params, tr.ticks(10.0))
+    trace, summary = _jax_rollout(gf.params, gf.params, gf.gains, gf.config, traj.reference,
+                                  "rk4", 1)
+    res = runner.run_simulated(VALID, 10.0, d, out_dir=tmp_path, reference=traj.reference,
+                               fast=True)
+    theta_c, log = _c_theta(res)
+    diff = np.abs(theta_c - np.asarray(trace.theta)).max(axis=1)
+    assert diff[:6000].max() <= 1e-9, diff[:6000].max()
+    q = 2 * np.pi / 132000.0
+    assert diff.max() < q
+    np.testing.assert_allclose(res["tracking"]["max_error_rad"], np.asarray(summary.max_error),
+                               rtol=0.2)
+
+
+def test_run_log_is_an_identification_log(build, tmp_path):
+    d, _ = build
+    res = runner.run_simulated(VALID, 2.0, d, out_dir=tmp_path, fast=True)
+    log = runner.read_csv(res["log"])
+    assert list(log)[:5] == ["t", "theta2", "theta5", "tau2", "tau5"]
+    np.testing.assert_array_equal(log["t"], np.arange(2000) / 1000.0)
+    side = json.loads((tmp_path / "run.json").read_text())  # the sidecar NAME.json
+    assert side["rate_hz"] == 1000 and side["gains"]["kv"] == [500, 500]
+    logio = pytest.importorskip("fivebar_jax.identification.logio")
+    back = logio.read_log(res["log"], gfm.read_gain_file(VALID).params, strict=True)
+    assert back.theta.shape == (2000, 2) and back.alpha_ref is not None
+
+
+def test_realtime_loop_statistics(build, tmp_path):
+    d, rt = build
+    stats = tmp_path / "s.json"
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--duration", "1",
+                           "--stats", str(stats)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(stats.read_text())
+    loop = s["loop"]
+    assert s["ticks_run"] == 1000 and s["mode"] == "realtime"
+    assert loop["sched_fifo"] or "SCHED_FIFO" in loop["warnings"]
+    assert loop["latency_ns"]["min"] >= 0 and loop["latency_ns"]["max"] >= loop["latency_ns"]["p50"]
+    assert loop["overruns"] >= 0 and loop["tick_ns"]["p50"] > 0
+    assert "overruns" in proc.stdout and "latency" in proc.stdout
+
+
+def test_safe_state_on_lost_encoder(build, tmp_path):
+    d, rt = build
+    res = runner.run_simulated(VALID, 2.0, d, out_dir=tmp_path, fast=True,
+                               extra_args=["--lose-encoder-at", "500"])
+    assert res["returncode"] == 1 and res["fault"] == "encoder_lost"
+    assert res["fault_tick"] == 500 and res["ticks_run"] == 501
+    log = runner.read_csv(res["log"])
+    assert log["tau2"][-1] == 0 and log["tau5"][-1] == 0 and log["tau2"][-2] != 0
+    assert "safe state" in res["stderr"]
+
+
+def test_runtime_refuses_each_corpus_file_with_its_code(build):
+    _, rt = build
+    expected = dict(line.split() for line in open(CORPUS / "EXPECTED")
+                    if line.strip() and not line.startswith("#"))
+    for name, code in expected.items():
+        flag = "--plant" if name.startswith("plant_") else "--gains"
+        proc = subprocess.run([str(rt), "check", flag, str(CORPUS / name)], capture_output=True,
+                              text=True, timeout=10)
+        assert proc.returncode == gfm.ERROR_CODES[code], (name, proc.stdout)
+        assert proc.stdout.startswith(code), (name, proc.stdout)
+    # and a refusal as the runner reports it
+    with pytest.raises(gfm.GainFileError) as info:
+        runner.eval_torques(rt, CORPUS / "unstable_gains.toml", np.zeros((1, 12)))
+    assert info.value.code == "FB_ERR_UNSTABLE_GAINS"
+
+
+def test_generated_c_header_compiles_and_equals_the_file(build, tmp_path, gain_file):
+    d, _ = build
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    gfm.write_c_header(tmp_path / "gains.h", gain_file)
+    (tmp_path / "main.c").write_text(r'''
+#include <stdio.h>
+#include <string.h>
+#include "gains.h"
+int main(int argc, char **argv) {
+    fb_gain_file f;
+    fb_error e;
+    (void)argc;
+    if (fb_validate_gain_file(&FIVEBAR_GAINS, &e) != FB_OK) {
+        printf("invalid: %s\n", e.message);
+        return 1;
+    }
+    if (fb_load_gain_file(argv[1], &f, &e) != FB_OK) {
+        printf("load: %s\n", e.message);
+        return 1;
+    }
+    printf("%s %.17g %.17g\n", memcmp(&f, &FIVEBAR_GAINS, sizeof f) == 0 ? "same" : "different",
+           FB_RATED_TORQUE_NM, FB_RATED_VELOCITY_RAD_S);
+    return 0;
+}
+''')
+    exe = tmp_path / "main"
+    subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                    f"-I{SRC / 'include'}", f"-I{tmp_path}", str(tmp_path / "main.c"),
+                    str(d / "libfivebar.a"), "-lm", "-o", str(exe)], check=True, timeout=60)
+    out = subprocess.run([str(exe), str(VALID)], capture_output=True, text=True, timeout=10)
+    assert out.returncode == 0, out.stdout
+    same, torque, velocity = out.stdout.split()
+    assert same == "same"
+    assert float(torque) == gfm.RATED_TORQUE_NM and float(velocity) == gfm.RATED_VELOCITY_RAD_S
+
+
+# ---- sanitizers and fuzzing ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sanitized_build(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rt-asan")
+    runner.build_runtime(d, build_type="Debug", sanitize=True)
+    return d
+
+
+def test_ctest_clean_under_address_and_undefined_sanitizers(sanitized_build, gain_file):
+    d = sanitized_build
+    proc = subprocess.run(["ctest", "--test-dir", str(d), "--output-on-failure"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    assert "100% tests passed" in proc.stdout
+    # the eval path too, on states of every branch
+    states = _random_states(gain_file.params, 2000, np.random.default_rng(11))
+    out = runner.eval_torques(d / "fivebar-rt", VALID, np.column_stack(states))
+    assert np.all(np.isfinite(out))
+
+
+def test_fuzz_the_loader_for_20_seconds(sanitized_build, tmp_path_factory, record_property):
+    """libFuzzer (clang) when available, else the random-mutation driver; both under ASan +
+    UBSan, seeded with the corpus. Any crash, sanitizer report or broken invariant fails."""
+    seeds = tmp_path_factory.mktemp("fuzz-corpus")
+    for f in CORPUS.glob("*.toml"):
+        shutil.copy(f, seeds)
+    cmd = None
+    if shutil.which("clang"):
+        d = tmp_path_factory.mktemp("rt-fuzz")
+        try:
+            runner.build_runtime(d, fuzz=True, compiler="clang")
+            cmd = [str(d / "fuzz_loader"), "-max_total_time=20", "-max_len=70000",
+                   f"-dict={SRC / 'fuzz' / 'gainfile.dict'}", "-print_final_stats=1", str(seeds)]
+            engine = "libFuzzer"
+        except runner.RuntimeBuildError as exc:  # clang without its runtime (libclang-rt-*-dev)
+            print(f"\nno libFuzzer build ({str(exc).splitlines()[0]}); random driver instead")
+    if cmd is None:
+        cmd = [str(sanitized_build / "fuzz_loader_random"), "-seconds=20", str(seeds)]
+        engine = "random-mutation driver"
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    runs = int(re.search(r"Done (\d+) runs", proc.stdout + proc.stderr).group(1))
+    assert runs > 10_000
+    record_property("fuzz_executions", runs)
+    print(f"\nfuzzed the loader with {engine}: {runs} executions in 20 s, no crash")
