@@ -18,6 +18,8 @@ COMMANDS = {
                  "the whole job on the built-in virtual robot"),
     "simulate": ("fivebar_jax.commands.simulate",
                  "closed-loop CTC simulation; writes a log CSV, plots and a JSON summary"),
+    "identify": ("fivebar_jax.commands.identify", "inertia, armature and friction from logs"),
+    "excitation": ("fivebar_jax.commands.excitation", "optimised excitation reference CSV"),
     "export": ("fivebar_jax.commands.export",
                "write the gain file (+ C header, ROS 2 YAML) the robot loads"),
 }

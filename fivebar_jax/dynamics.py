@@ -6,7 +6,8 @@ M includes the armature (reflected rotor inertia) of each actuated joint; fricti
 separate term (``actuators.friction_torque``). Two implementations of (M, C w, g):
 
 * ``method="closed_form"`` (default, the hot path): hand-derived link Jacobians and their
-  velocity-product terms, no nested autodiff.
+  velocity-product terms, written on components in ``closed_form.dynamics_terms``; no
+  nested autodiff, no inverse trigonometry.
 * ``method="autodiff"``: the paper's method (eqs. 47-49): M = sum J_i^T M_i J_i,
   C w = sum J_i^T M_i (dJ_i/dt w), g = -sum J_i^T m_i g_vec, with each link's Jacobian J_i
   (centre-of-mass velocity and angular rate per unit omega) and its time derivative taken by
@@ -28,10 +29,6 @@ from fivebar_jax.params import FiveBarParams
 
 def _e(t):
     return jnp.stack([jnp.cos(t), jnp.sin(t)], axis=-1)
-
-
-def _perp(e):
-    return jnp.stack([-e[..., 1], e[..., 0]], axis=-1)
 
 
 def _closed_form_terms(p: FiveBarParams, th, w):

@@ -1,0 +1,482 @@
+"""Estimators of the standard / base parameters from identification samples.
+
+* ``ordinary_ls`` / ``weighted_ls``: IDIM-OLS and IDIM-WLS on the base parameters (weights:
+  the inverse residual standard deviation of each joint's equation, Gautier's WLS).
+* ``physically_consistent``: the LMI estimate as a cvxpy problem (per link m >= min_mass and
+  the planar pseudo-inertia [[Izz, hx, hy], [hx, m, 0], [hy, 0, m]] >= 0; armature, viscous
+  and Coulomb >= 0; optional bounds and a regulariser toward a CAD prior), solved by Clarabel
+  (SCS as fallback). The unidentifiable directions are pinned to the prior by a regulariser
+  that acts on the regressor's null space only, so it does not bias the base parameters.
+* ``output_error``: closed-loop output-error refinement (DIDIM-like): batched differentiable
+  rollouts of the logged references through the logged controller and the analytic plant of
+  the estimate, torque error minimised by optax L-BFGS in whitened base coordinates, then
+  projected back onto the physically consistent set.
+* ``fit_friction_nonlinear``: Stribeck / smoothing of the friction by variable projection.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from fivebar_jax.actuators import friction_torque
+from fivebar_jax.control import ControllerConfig, Gains
+from fivebar_jax.params import FiveBarParams, params_from_dict
+from fivebar_jax.plants.analytic import AnalyticPlant
+from fivebar_jax.rollout import rollout
+from fivebar_jax.identification import regressor as reg
+
+METHODS = ("ls", "wls", "lmi", "oe")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Stacked IDIM equations: y = Y @ pi + e. Y (n, 22), y (n,) [N m]; joint (n,) 0/1;
+    run (n,) index of the log each row comes from."""
+
+    Y: np.ndarray
+    y: np.ndarray
+    joint: np.ndarray
+    run: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.y)
+
+
+def build_problem(samples_list, template: FiveBarParams) -> Problem:
+    """Regressor rows of every kept (sample, joint); the Stribeck part of the friction, which
+    is not in pi, is taken from the template and subtracted from the torque."""
+    ys, taus, joints, runs = [], [], [], []
+    for k, s in enumerate(samples_list):
+        th, w, a = (jnp.asarray(x) for x in (s.theta, s.omega, s.alpha))
+        y = np.asarray(reg.regressor(template, th, w, a))  # (N, 2, 22)
+        tau = s.tau - np.asarray(reg.stribeck_torque(template, w))
+        keep = s.keep
+        ys.append(y[keep])
+        taus.append(tau[keep])
+        joints.append(np.nonzero(keep)[1])
+        runs.append(np.full(int(keep.sum()), k))
+    if not ys or sum(len(t) for t in taus) == 0:
+        raise ValueError("no usable samples (every row near a velocity reversal or an edge)")
+    return Problem(Y=np.concatenate(ys), y=np.concatenate(taus), joint=np.concatenate(joints),
+                   run=np.concatenate(runs))
+
+
+@dataclasses.dataclass(frozen=True)
+class LSResult:
+    """Least-squares estimate of the base parameters: values (r,), covariance (r, r),
+    std (r,), per-joint residual std sigma (2,), row weights (n,) used, condition number of
+    the weighted base regressor."""
+
+    pi_base: np.ndarray
+    cov: np.ndarray
+    std: np.ndarray
+    sigma: np.ndarray
+    weights: np.ndarray
+    cond: float
+
+
+def _joint_sigma(res, joint, n_par):
+    dof = max(len(res) - n_par, 1)
+    return np.array([np.sqrt(np.sum(res[joint == j] ** 2) / max(dof * np.mean(joint == j), 1))
+                     for j in (0, 1)])
+
+
+def _weighted_ls(problem: Problem, base, weights):
+    a = base.columns(problem.Y) * weights[:, None]
+    b = problem.y * weights
+    x, *_ = np.linalg.lstsq(a, b, rcond=None)
+    res = b - a @ x
+    dof = max(len(b) - len(x), 1)
+    s2 = float(res @ res) / dof
+    cov = s2 * np.linalg.pinv(a.T @ a)
+    return x, cov, np.linalg.cond(a)
+
+
+def ordinary_ls(problem: Problem, base) -> LSResult:
+    """IDIM-OLS on the base parameters; covariance sigma^2 (W^T W)^-1."""
+    w = np.ones(problem.n)
+    x, cov, cond = _weighted_ls(problem, base, w)
+    sigma = _joint_sigma(problem.y - base.columns(problem.Y) @ x, problem.joint, len(x))
+    return LSResult(x, cov, np.sqrt(np.diag(cov)), sigma, w, cond)
+
+
+def weighted_ls(problem: Problem, base) -> LSResult:
+    """IDIM-WLS: OLS, then each joint's rows weighted by 1 / (its residual std)."""
+    ols = ordinary_ls(problem, base)
+    w = 1.0 / ols.sigma[problem.joint]
+    x, cov, cond = _weighted_ls(problem, base, w)
+    sigma = _joint_sigma(problem.y - base.columns(problem.Y) @ x, problem.joint, len(x))
+    return LSResult(x, cov, np.sqrt(np.diag(cov)), sigma, w, cond)
+
+
+def parameter_scale(prior_pi, template: FiveBarParams):
+    """Typical magnitude of each standard parameter (22,), for conditioning."""
+    prior_pi = np.asarray(prior_pi, dtype=float)
+    lengths = np.asarray(template.lengths)[[1, 2, 3, 4]]
+    s = np.empty(reg.N_PARAMS)
+    for i, k in enumerate(reg.LINKS):
+        sl = reg.link_slice(k)
+        m = max(abs(prior_pi[sl][0]), 1e-2)
+        s[sl] = [m, m * lengths[i], m * lengths[i], m * lengths[i] ** 2]
+    for j in reg.JOINTS:
+        s[reg.index(f"ia{j}")] = max(abs(prior_pi[reg.index(f"ia{j}")]), 1e-3)
+        s[reg.index(f"fv{j}")] = max(abs(prior_pi[reg.index(f"fv{j}")]), 1e-2)
+        s[reg.index(f"fc{j}")] = max(abs(prior_pi[reg.index(f"fc{j}")]), 1e-2)
+    return s
+
+
+def consistency_violations(pi, tol: float = 1e-9) -> list:
+    """One line per physical-consistency violation of a standard vector (empty if none):
+    mass <= 0, pseudo-inertia not PSD (Izz about the centre of mass < 0), negative armature
+    or friction."""
+    pi = np.asarray(pi, dtype=float)
+    out = []
+    for k in reg.LINKS:
+        m, hx, hy, izz = pi[reg.link_slice(k)]
+        if m <= 0:
+            out.append(f"link {k}: mass {m:.4g} kg <= 0")
+            continue
+        izz_c = izz - (hx**2 + hy**2) / m
+        if izz_c < -tol * max(abs(izz), 1e-6):
+            out.append(f"link {k}: pseudo-inertia not PSD (Izz about the centre of mass "
+                       f"{izz_c:.4g} kg m^2 < 0)")
+    for j in reg.JOINTS:
+        for q, what in (("ia", "armature"), ("fv", "viscous friction"),
+                        ("fc", "Coulomb friction")):
+            v = pi[reg.index(f"{q}{j}")]
+            if v < -tol * 1e-3:
+                out.append(f"joint {j}: {what} {v:.4g} < 0")
+    return out
+
+
+_SOLVER_OPTIONS = {"CLARABEL": {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
+                                 "max_iter": 500},
+                   "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000}}
+
+
+def consistent_fit(a, c, base, prior_pi, template: FiveBarParams, min_mass: float = 1e-4,
+                   bounds: dict | None = None, prior_weight: float = 0.0,
+                   solver: str | None = None, null_weight: float = 1e-8):
+    """min ||a pi - c||^2 (+ regularisers) over physically consistent standard vectors pi.
+
+    a (n, 22), c (n,). The null space of ``a`` (from ``base``) is pinned to ``prior_pi`` by a
+    small regulariser (``null_weight``, relative to the data's largest singular value) that
+    leaves the base parameters free; ``prior_weight`` > 0 adds
+    prior_weight * ||(pi - prior) / scale||^2 in every direction (poorly exciting data);
+    ``bounds``: {name: (lo, hi)} on standard parameters (None for no bound).
+    Returns (pi (22,), info dict)."""
+    prior_pi = np.asarray(prior_pi, dtype=float)
+    scale = parameter_scale(prior_pi, template)
+    q, r = np.linalg.qr(np.asarray(a) * scale[None, :])
+    cq = q.T @ np.asarray(c)
+    norm = max(float(np.linalg.norm(r, 2)), 1e-300)
+    r, cq = r / norm, cq / norm
+    null = np.linalg.qr(base.null_space / scale[:, None])[0]  # orthonormal, scaled coords
+    x = cp.Variable(reg.N_PARAMS)
+    x_prior = prior_pi / scale
+    lam = null_weight
+    obj = cp.sum_squares(r @ x - cq) + lam * cp.sum_squares(null.T @ (x - x_prior))
+    # The data term can be tiny (noise-free logs): tight tolerances keep it exact.
+    if prior_weight > 0:
+        obj = obj + prior_weight * cp.sum_squares(x - x_prior) / reg.N_PARAMS
+    pi = cp.multiply(scale, x)
+    cons = []
+    for k in reg.LINKS:
+        i = reg.link_slice(k).start
+        m, hx, hy, izz = pi[i], pi[i + 1], pi[i + 2], pi[i + 3]
+        pseudo = cp.Variable((3, 3), PSD=True)
+        cons += [pseudo[0, 0] == izz, pseudo[0, 1] == hx, pseudo[0, 2] == hy,
+                 pseudo[1, 1] == m, pseudo[2, 2] == m, pseudo[1, 2] == 0, m >= min_mass]
+    for j in reg.JOINTS:
+        cons += [pi[reg.index(f"{q}{j}")] >= 0 for q in ("ia", "fv", "fc")]
+    for name, (lo, hi) in (bounds or {}).items():
+        i = reg.index(name)
+        if lo is not None:
+            cons.append(pi[i] >= lo)
+        if hi is not None:
+            cons.append(pi[i] <= hi)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    tried = [solver] if solver else ["CLARABEL", "SCS"]
+    status, used = None, None
+    for s in tried:
+        try:
+            prob.solve(solver=s, **_SOLVER_OPTIONS.get(s, {}))
+        except cp.error.SolverError:
+            continue
+        status, used = prob.status, s
+        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            break
+    if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise ValueError(f"physically consistent estimate: solver status {status} "
+                         "(bounds infeasible?)")
+    out = np.asarray(x.value) * scale
+    # Clean the solver's last digits: the PSD constraint holds to ~1e-9 relative.
+    for k in reg.LINKS:
+        sl = reg.link_slice(k)
+        m, hx, hy, izz = out[sl]
+        out[sl.start + 3] = max(izz, (hx**2 + hy**2) / m)
+    for j in reg.JOINTS:
+        for qn in ("ia", "fv", "fc"):
+            out[reg.index(f"{qn}{j}")] = max(out[reg.index(f"{qn}{j}")], 0.0)
+    return out, {"solver": used, "status": status}
+
+
+def physically_consistent(problem: Problem, base, prior_pi, template: FiveBarParams,
+                          weights=None, **kw):
+    """The LMI estimate on the IDIM equations (rows weighted by ``weights``, default WLS)."""
+    if weights is None:
+        weights = weighted_ls(problem, base).weights
+    return consistent_fit(problem.Y * weights[:, None], problem.y * weights, base, prior_pi,
+                          template, **kw)
+
+
+def standard_from_ls(ls: LSResult, base, prior_pi):
+    """A standard vector with the LS base values, the dependent parameters at the prior
+    (what plain LS gives; it can be physically inconsistent)."""
+    return base.to_standard(ls.pi_base, np.asarray(prior_pi)[base.dependent])
+
+
+# ---------------------------------------------------------------- output error (closed loop)
+
+def controller_from_log(log):
+    """(model params, gains, config) of the controller that produced ``log``, from its
+    sidecar (keys model_params, gains, controller, rate_hz); ValueError if absent."""
+    meta = log.metadata
+    missing = [k for k in ("model_params", "gains") if k not in meta]
+    if missing or log.reference is None:
+        what = missing + ([] if log.reference is not None else ["reference columns"])
+        raise ValueError(f"{log.path}: output-error needs the controller in the sidecar and the "
+                         f"reference in the log; missing {what}")
+    model = params_from_dict(meta["model_params"])
+    gains = Gains.from_dict(meta["gains"])
+    c = meta.get("controller", {})
+    config = ControllerConfig(
+        rate_hz=float(meta.get("rate_hz", log.rate_hz)), quantize=bool(c.get("quantize", True)),
+        velocity_cutoff_hz=c.get("velocity_cutoff_hz"), delay_ticks=int(c.get("delay_ticks", 0)),
+        integral_limit=float(c.get("integral_limit", 0.05)),
+        saturate=bool(c.get("saturate", True)))
+    return model, gains, config
+
+
+def _stack_runs(logs):
+    n = max(log.n for log in logs)
+
+    def pad(x):
+        return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
+
+    refs = tuple(np.stack([pad(np.asarray(log.reference[i])) for log in logs]) for i in range(3))
+    tau = np.stack([pad(log.tau) for log in logs])
+    mask = np.stack([(np.arange(n) < log.n) for log in logs]).astype(float)
+    theta0 = np.stack([log.theta[0] for log in logs])
+    return refs, tau, mask, theta0
+
+
+def simulate_torque(pi, template, logs, substeps: int = 1):
+    """Closed-loop simulated saturated torque (n_runs, T, 2) for each log's reference and
+    controller, with the analytic plant of ``pi``."""
+    setups = [controller_from_log(log) for log in logs]
+    refs, _, _, theta0 = _stack_runs(logs)
+    model, gains, config = setups[0]
+    fn = _batched_rollout(substeps)
+    return np.asarray(fn(jnp.asarray(pi), template, model, gains, config,
+                         tuple(map(jnp.asarray, refs)), jnp.asarray(theta0)))
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_rollout(substeps):
+    def one(pi, template, model, gains, config, ref, theta0):
+        plant = AnalyticPlant(reg.params_from_vector(pi, template), "rk4", substeps)
+        trace, _ = rollout(plant, model, gains, ref, config, theta0=theta0)
+        return trace.tau_sat
+
+    batched = jax.vmap(one, in_axes=(None, None, None, None, None, 0, 0))
+    return jax.jit(batched)
+
+
+OE_OPTIMIZERS = ("gauss-newton", "lbfgs")
+
+
+def output_error(logs, template: FiveBarParams, pi0, base, info_r, iterations: int = 3,
+                 substeps: int = 1, optimizer: str = "gauss-newton", prior_pi=None,
+                 progress=None, **consistent_kw):
+    """Refine ``pi0`` by closed-loop output error on the commanded torque (DIDIM-like).
+
+    logs: Logs with reference columns and the controller in their sidecar (all from the same
+    controller). The residual is the batched rollout's saturated torque minus the logged one,
+    per joint divided by its initial RMS. Only the base parameters move (coordinates
+    z = info_r @ delta_base, info_r (r, r) the factor of the weighted base information
+    matrix, so the problem is close to round); the null space stays at pi0.
+
+    optimizer: "gauss-newton" (default): damped Gauss-Newton steps with the exact Jacobian of
+    the rollout by forward-mode autodiff (jax.jacfwd: r tangents through the scan, far cheaper
+    than reverse mode over thousands of ticks); "lbfgs": optax L-BFGS with forward-mode
+    gradients and a value-only backtracking line search. The result is projected back onto
+    the physically consistent set in the information metric.
+    Returns (pi (22,), info dict).
+    """
+    if optimizer not in OE_OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OE_OPTIMIZERS}, got {optimizer!r}")
+    setups = [controller_from_log(log) for log in logs]
+    model, gains, config = setups[0]
+    for m2, g2, c2 in setups[1:]:
+        same = (c2 == config and all(np.allclose(getattr(g2, k), getattr(gains, k))
+                                     for k in ("kp", "kv", "ki"))
+                and np.allclose(reg.vector_from_params(m2), reg.vector_from_params(model)))
+        if not same:
+            raise ValueError("output-error needs every log from the same controller "
+                             "(model, gains, config)")
+    refs, tau, mask, theta0 = _stack_runs(logs)
+    refs = tuple(map(jnp.asarray, refs))
+    tau, theta0 = jnp.asarray(tau), jnp.asarray(theta0)
+    w_tick = jnp.asarray(mask)[..., None] / np.sqrt(mask.sum())
+    sim = _batched_rollout(substeps)
+    r = base.n_base
+    lift = np.zeros((reg.N_PARAMS, r))
+    lift[base.independent, np.arange(r)] = 1.0
+    pi0_j = jnp.asarray(pi0)
+    m_lift = jnp.asarray(lift @ np.linalg.inv(info_r))
+    res0 = np.asarray(sim(pi0_j, template, model, gains, config, refs, theta0) - tau)
+    sig = jnp.asarray(np.sqrt((res0**2 * mask[..., None]).sum((0, 1)) / mask.sum()))
+
+    def residual(z):
+        pi = pi0_j + m_lift @ z
+        e = (sim(pi, template, model, gains, config, refs, theta0) - tau) / sig
+        return (w_tick * e).reshape(-1)
+
+    def loss(z):
+        return 0.5 * jnp.sum(residual(z) ** 2)
+
+    z = jnp.zeros(r)
+    history = [float(loss(z))]
+    steps = range(iterations) if progress is None else progress(range(iterations),
+                                                                  desc="output error")
+    if optimizer == "gauss-newton":
+        jac = jax.jit(jax.jacfwd(residual))
+        lam = 1e-6
+        for _ in steps:
+            j = np.asarray(jac(z))
+            e = np.asarray(residual(z))
+            jtj, jte = j.T @ j, j.T @ e
+            while True:
+                dz = -np.linalg.solve(jtj + lam * np.diag(np.diag(jtj)), jte)
+                trial = z + jnp.asarray(dz)
+                value = float(loss(trial))
+                if value <= history[-1] or lam > 1e6:
+                    break
+                lam *= 10.0
+            if value <= history[-1]:
+                z = trial
+                lam = max(lam / 10.0, 1e-9)
+            history.append(min(value, history[-1]))
+    else:
+        grad = jax.jit(jax.jacfwd(loss))
+        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=12))
+        state = opt.init(z)
+        for _ in steps:
+            g = grad(z)
+            updates, state = opt.update(g, state, z, value=loss(z), grad=g, value_fn=loss)
+            z = optax.apply_updates(z, updates)
+            history.append(float(loss(z)))
+    pi_oe = np.asarray(pi0_j + m_lift @ z)
+    bmat = base.matrix
+    a = info_r @ bmat
+    pi_c, info = consistent_fit(a, a @ pi_oe, base, pi0 if prior_pi is None else prior_pi,
+                                template, **consistent_kw)
+    info = dict(info, optimizer=optimizer, loss_history=history,
+                torque_sigma=np.asarray(sig).tolist(),
+                projection_shift=float(np.linalg.norm(info_r @ (bmat @ (pi_c - pi_oe)))))
+    return pi_c, info
+
+
+# ---------------------------------------------------------------- nonlinear friction
+
+def fit_friction_nonlinear(problem_samples, template: FiveBarParams, base, iterations: int = 60):
+    """Fit the Stribeck bump (static level, velocity) and the Coulomb smoothing of each
+    joint together with the base parameters, by variable projection: for given nonlinear
+    parameters the rest is linear least squares; L-BFGS (optax) on log-parameters outside.
+
+    problem_samples: list of ``preprocess.Samples`` (keep the reversals: that is where the
+    shape shows). Returns (template with the fitted stribeck_static, stribeck_velocity,
+    coulomb_smoothing and the fitted viscous/coulomb, base values (r,), info)."""
+    ys, taus, ws, joints = [], [], [], []
+    for s in problem_samples:
+        y = np.asarray(reg.regressor(template, *(jnp.asarray(x) for x in
+                                                 (s.theta, s.omega, s.alpha))))
+        keep = s.keep
+        ys.append(y[keep])
+        taus.append(s.tau[keep])
+        ws.append(s.omega[keep])
+        joints.append(np.nonzero(keep)[1])
+    y_all = base.columns(np.concatenate(ys))
+    tau = jnp.asarray(np.concatenate(taus))
+    w_all = jnp.asarray(np.concatenate(ws))
+    joint = jnp.asarray(np.concatenate(joints))
+    fc_cols = [int(np.flatnonzero(base.independent == reg.index(f"fc{j}"))[0])
+               for j in reg.JOINTS]
+    lin = jnp.asarray(np.delete(y_all, fc_cols, axis=1))
+    a0 = template.actuators
+    onehot = jax.nn.one_hot(joint, 2)
+
+    def columns(log_s, log_vs):
+        """Regressor columns of (coulomb_j, stribeck_static_j) from the friction model."""
+        a = dataclasses.replace(a0, coulomb_smoothing=jnp.exp(log_s),
+                                stribeck_velocity=jnp.exp(log_vs))
+
+        def f(c, fs, w):
+            return friction_torque(dataclasses.replace(a, viscous=jnp.zeros(2), coulomb=c,
+                                                       stribeck_static=fs), w)
+
+        jc = jax.vmap(jax.jacfwd(f, argnums=(0, 1)), in_axes=(None, None, 0))(
+            jnp.zeros(2), jnp.zeros(2), w_all)  # each (n, 2, 2)
+        pick = lambda j: jnp.einsum("nk,nkj->nj", onehot, j)  # noqa: E731
+        return jnp.concatenate([pick(jc[0]), pick(jc[1])], axis=1)  # (n, 4)
+
+    def solve(z):
+        a = jnp.concatenate([lin, columns(z[:2], z[2:])], axis=1)
+        x = jnp.linalg.lstsq(a, tau)[0]
+        return x, a
+
+    def loss(z):
+        x, a = solve(z)
+        return 0.5 * jnp.mean((a @ x - tau) ** 2) * 1e4
+
+    opt = optax.lbfgs()
+    vg = optax.value_and_grad_from_state(loss)
+
+    def descend(z0):
+        def body(_, carry):
+            z, state = carry
+            value, grad = vg(z, state=state)
+            updates, state = opt.update(grad, state, z, value=value, grad=grad,
+                                        value_fn=loss)
+            return optax.apply_updates(z, updates), state
+
+        return jax.lax.fori_loop(0, iterations, body, (z0, opt.init(z0)))[0]
+
+    # multi-start over a grid of (smoothing, Stribeck velocity): the problem has local minima
+    grid = np.array([(s_, v_) for s_ in (0.005, 0.03) for v_ in (0.03, 0.1, 0.3)])
+    starts = jnp.log(jnp.asarray(np.repeat(grid, 2, axis=1)))  # (6, 4): s2, s5, vs2, vs5
+    ends = jax.jit(jax.vmap(descend))(starts)
+    losses = jax.vmap(loss)(ends)
+    z = ends[int(jnp.nanargmin(losses))]
+    x, _ = solve(z)
+    x = np.asarray(x)
+    n_lin = lin.shape[1]
+    coulomb, fs = x[n_lin:n_lin + 2], x[n_lin + 2:]
+    base_vals = np.empty(base.n_base)
+    others = [i for i in range(base.n_base) if i not in fc_cols]
+    base_vals[others] = x[:n_lin]
+    base_vals[fc_cols] = coulomb
+    a = dataclasses.replace(a0, coulomb_smoothing=jnp.exp(z[:2]),
+                            stribeck_velocity=jnp.exp(z[2:]), stribeck_static=jnp.asarray(fs),
+                            coulomb=jnp.asarray(coulomb))
+    return template.replace(actuators=a), base_vals, {"loss": float(loss(z))}

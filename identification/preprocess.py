@@ -1,0 +1,155 @@
+"""From logged encoder angles and torques to identification samples.
+
+Zero-phase low-pass filtering and differentiation (Butterworth ``filtfilt`` then central
+differences, or Savitzky-Golay), the same filter on the torque (parallel filtering, so the
+regressor and the torque see the same delay-free band), cut-off from the data or given,
+rows near velocity reversals dropped (Coulomb friction is ill-defined there and the filtered
+torque smears its jump), edges trimmed, and decimation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.signal
+
+FILTERS = ("butter", "savgol", "none")  # "none": noise-free or already filtered logs
+
+
+def motion_bandwidth(theta, rate_hz: float, energy: float = 0.999) -> float:
+    """Frequency [Hz] below which ``energy`` of the detrended angles' power lies (Welch)."""
+    x = scipy.signal.detrend(np.asarray(theta, dtype=float), axis=0)
+    nper = int(min(len(x), 8 * rate_hz))
+    f, pxx = scipy.signal.welch(x, fs=rate_hz, nperseg=nper, axis=0)
+    pxx = pxx.sum(axis=1)
+    cum = np.cumsum(pxx) / max(pxx.sum(), 1e-300)
+    return float(f[min(np.searchsorted(cum, energy), len(f) - 1)])
+
+
+def choose_cutoff(theta, rate_hz: float) -> float:
+    """Cut-off [Hz] from the data: ten times the motion's bandwidth (Gautier's rule of
+    thumb), kept within [2 Hz, rate / 20]."""
+    bw = motion_bandwidth(theta, rate_hz)
+    return float(np.clip(10.0 * max(bw, 0.1), 2.0, rate_hz / 20.0))
+
+
+def lowpass(x, cutoff_hz: float, rate_hz: float, order: int = 4):
+    """Zero-phase Butterworth low-pass (filtfilt) along axis 0."""
+    sos = scipy.signal.butter(order, cutoff_hz, fs=rate_hz, output="sos")
+    return scipy.signal.sosfiltfilt(sos, np.asarray(x, dtype=float), axis=0)
+
+
+def savgol_window(cutoff_hz: float, rate_hz: float, polyorder: int = 3) -> int:
+    """Odd Savitzky-Golay window whose -3 dB frequency is about ``cutoff_hz``
+    (Schafer's approximation f_c = (N + 1) / (3.2 L - 4.6) fs for polynomial order N)."""
+    length = ((polyorder + 1) * rate_hz / cutoff_hz + 4.6) / 3.2
+    n = max(int(round(length)), polyorder + 2)
+    return n + 1 if n % 2 == 0 else n
+
+
+def derivative(x, dt: float):
+    """d/dt along axis 0 by fourth-order central differences (second order at the ends)."""
+    x = np.asarray(x, dtype=float)
+    d = np.gradient(x, dt, axis=0)
+    d[2:-2] = (x[:-4] - 8.0 * x[1:-3] + 8.0 * x[3:-1] - x[4:]) / (12.0 * dt)
+    return d
+
+
+def differentiate(theta, rate_hz: float, cutoff_hz: float, method: str = "butter"):
+    """(theta, omega, alpha) filtered, each like ``theta`` (T, 2) [rad, rad/s, rad/s^2]."""
+    dt = 1.0 / rate_hz
+    if method == "butter":
+        th = lowpass(theta, cutoff_hz, rate_hz)
+        w = derivative(th, dt)
+        return th, w, derivative(w, dt)
+    if method == "none":
+        w = derivative(theta, dt)
+        return np.asarray(theta, dtype=float), w, derivative(w, dt)
+    if method == "savgol":
+        n = savgol_window(cutoff_hz, rate_hz)
+        return tuple(scipy.signal.savgol_filter(theta, n, 3, deriv=d, delta=dt, axis=0)
+                     for d in (0, 1, 2))
+    raise ValueError(f"unknown filter {method!r} (choose from {FILTERS})")
+
+
+def smooth(x, rate_hz: float, cutoff_hz: float, method: str = "butter"):
+    """The zero-phase filter of ``differentiate`` applied to another signal (the torque)."""
+    if method == "butter":
+        return lowpass(x, cutoff_hz, rate_hz)
+    if method == "none":
+        return np.asarray(x, dtype=float)
+    return scipy.signal.savgol_filter(x, savgol_window(cutoff_hz, rate_hz), 3, axis=0)
+
+
+def reversal_mask(omega, guard: int, min_speed: float):
+    """(T, 2) bool, False for joint rows within ``guard`` samples of a velocity sign change
+    or slower than ``min_speed`` [rad/s]."""
+    omega = np.asarray(omega)
+    keep = np.abs(omega) >= min_speed
+    for j in range(omega.shape[1]):
+        flips = np.flatnonzero(np.signbit(omega[1:, j]) != np.signbit(omega[:-1, j]))
+        near = np.zeros(len(omega), bool)
+        for k in flips:
+            near[max(0, k - guard):k + guard + 2] = True
+        keep[:, j] &= ~near
+    return keep
+
+
+@dataclasses.dataclass(frozen=True)
+class Samples:
+    """Identification samples of one log, after filtering, trimming and decimation.
+
+    t (N,) [s]; theta, omega, alpha, tau (N, 2) (filtered); keep (N, 2) bool: joint rows
+    used for identification; cutoff_hz, filter, decimation as applied; path of the log.
+    """
+
+    path: str
+    t: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray
+    alpha: np.ndarray
+    tau: np.ndarray
+    keep: np.ndarray
+    cutoff_hz: float
+    filter: str
+    decimation: int
+
+
+TORQUE_TIMING = ("zoh", "sample")
+
+
+def preprocess(log, cutoff_hz: float | None = None, method: str = "butter",
+               decimation: int | None = None, reversal_speed: float = 0.05,
+               drop_reversals: bool = True, torque_timing: str = "zoh") -> Samples:
+    """Filter, differentiate, trim and decimate one ``Log``.
+
+    cutoff_hz: None chooses it from the data (``choose_cutoff``); decimation: None keeps
+    about four samples per cut-off period (the filtered signal carries nothing faster);
+    reversal_speed [rad/s]: rows slower than this, or within one cut-off period of a
+    velocity reversal, are marked keep = False. torque_timing: "zoh" (a command held over
+    the tick [t_k, t_k+1), as the controller applies it: its filtered value is moved back
+    half a tick to t_k) or "sample" (the torque at t_k itself).
+    """
+    if torque_timing not in TORQUE_TIMING:
+        raise ValueError(f"torque_timing must be one of {TORQUE_TIMING}, got {torque_timing!r}")
+    rate = log.rate_hz
+    fc = choose_cutoff(log.theta, rate) if cutoff_hz is None else float(cutoff_hz)
+    if not 0 < fc < rate / 2:
+        raise ValueError(f"cut-off {fc} Hz must be in (0, {rate / 2}) Hz for a {rate:g} Hz log")
+    th, w, a = differentiate(log.theta, rate, fc, method)
+    tau = smooth(log.tau, rate, fc, method)
+    if torque_timing == "zoh":
+        tau = np.concatenate([tau[:1], 0.5 * (tau[1:] + tau[:-1])])
+    guard = int(np.ceil(rate / fc))
+    keep = (reversal_mask(w, guard, reversal_speed) if drop_reversals
+            else np.ones_like(w, dtype=bool))
+    edge = min(int(np.ceil(2.0 * rate / fc)), log.n // 4)
+    keep[:edge] = False
+    keep[log.n - edge:] = False
+    step = max(1, int(rate / (4.0 * fc))) if decimation is None else int(decimation)
+    if step < 1:
+        raise ValueError(f"decimation must be >= 1, got {decimation}")
+    sl = slice(0, None, step)
+    return Samples(path=log.path, t=log.t[sl], theta=th[sl], omega=w[sl], alpha=a[sl],
+                   tau=tau[sl], keep=keep[sl], cutoff_hz=fc, filter=method, decimation=step)

@@ -1,0 +1,112 @@
+"""The physically consistent (LMI) estimate stays consistent where plain LS is not, and the
+nonlinear friction fit recovers the Stribeck and smoothing parameters."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fivebar_jax import inverse_dynamics, validate_params
+from fivebar_jax import trajectories as tr
+from fivebar_jax.logs import write_log
+from fivebar_jax.identification import estimators as est
+from fivebar_jax.identification import generate as gen
+from fivebar_jax.identification import logio
+from fivebar_jax.identification import preprocess as pre
+from fivebar_jax.identification import regressor as reg
+
+
+def _pseudo_inertia_eigs(pi):
+    out = []
+    for k in reg.LINKS:
+        m, hx, hy, izz = np.asarray(pi)[reg.link_slice(k)]
+        out.append(np.linalg.eigvalsh(np.array([[izz, hx, hy], [hx, m, 0], [hy, 0, m]])))
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def poor_problem(tmp_path_factory):
+    """1 s of tiny motion (0.03 rad) with quantised angles and 0.005 N m torque noise."""
+    truth, prior = gen.hidden_robot(), gen.cad_prior()
+    rng = np.random.default_rng(2)
+    t = tr.ticks(1.0, 1000.0)
+    traj, _ = gen.random_excitation(prior, t, rng, amplitude=0.03, base_frequency=1.0,
+                                    n_harmonics=3)
+    tau = np.asarray(inverse_dynamics(truth, traj.theta, traj.omega, traj.alpha))
+    tau = tau + rng.normal(0.0, 0.005, tau.shape)
+    q = float(prior.actuators.encoder_resolution[0])
+    th = np.round(np.asarray(traj.theta) / q) * q
+    path = tmp_path_factory.mktemp("poor") / "poor.csv"
+    write_log(path, {"t": np.asarray(t), "theta2": th[:, 0], "theta5": th[:, 1],
+                     "tau2": tau[:, 0], "tau5": tau[:, 1]})
+    samples = pre.preprocess(logio.read_log(path, prior))
+    base = reg.base_parameters(prior)
+    return est.build_problem([samples], prior), base, prior
+
+
+def test_lmi_consistent_where_ls_is_not(poor_problem):
+    problem, base, prior = poor_problem
+    prior_pi = reg.vector_from_params(prior)
+    for ls in (est.ordinary_ls(problem, base), est.weighted_ls(problem, base)):
+        pi_ls = est.standard_from_ls(ls, base, prior_pi)
+        bad = est.consistency_violations(pi_ls)
+        # plain LS: negative friction and armature, and non-PSD links
+        assert any("friction" in b and "< 0" in b for b in bad), bad
+        assert any("armature" in b for b in bad), bad
+        assert any("not PSD" in b for b in bad), bad
+        assert np.min(_pseudo_inertia_eigs(pi_ls)) < 0
+    for kw in ({}, {"prior_weight": 1e-3}, {"bounds": {"fc2": (0.01, 0.1)}}):
+        pi, info = est.physically_consistent(problem, base, prior_pi, prior, **kw)
+        assert info["status"] == "optimal"
+        assert est.consistency_violations(pi) == []
+        eig = _pseudo_inertia_eigs(pi)
+        assert np.all(eig >= -1e-12 * np.abs(eig).max())
+        masses = np.asarray(pi)[[reg.index(f"m{k}") for k in reg.LINKS]]
+        assert np.all(masses > 0)
+        for q in ("ia", "fv", "fc"):
+            assert all(pi[reg.index(f"{q}{j}")] >= 0 for j in reg.JOINTS)
+        validate_params(reg.params_from_vector(pi, prior))
+        if "bounds" in kw:
+            assert 0.01 - 1e-9 <= pi[reg.index("fc2")] <= 0.1 + 1e-9
+
+
+def test_lmi_equals_wls_when_unconstrained(poor_problem):
+    """With consistent data far from the constraints, the LMI base estimate is the WLS one
+    (the null-space regulariser does not bias the identifiable part)."""
+    _, base, prior = poor_problem
+    truth = gen.hidden_robot()
+    th, w, a = reg.random_motion(prior, 300, seed=5)
+    y = np.asarray(reg.regressor(prior, th, w, a)).reshape(-1, reg.N_PARAMS)
+    pi_true = np.asarray(reg.vector_from_params(truth))
+    rng = np.random.default_rng(0)
+    tau = y @ pi_true + rng.normal(0, 1e-3, len(y))
+    pi, _ = est.consistent_fit(y, tau, base, reg.vector_from_params(prior), prior)
+    ls = np.linalg.lstsq(base.columns(y), tau, rcond=None)[0]
+    np.testing.assert_allclose(base.from_standard(pi), ls, rtol=1e-5, atol=1e-8)
+
+
+def test_nonlinear_friction_fit():
+    """Samples with a Stribeck bump and a wider tanh: variable projection finds them."""
+    prior = gen.cad_prior()
+    a = prior.actuators
+    truth = gen.hidden_robot()
+    truth = truth.replace(actuators=dataclasses.replace(
+        truth.actuators, stribeck_static=jnp.array([0.02, 0.015]),
+        stribeck_velocity=jnp.array([0.08, 0.12]), coulomb_smoothing=jnp.array([0.02, 0.03])))
+    th, w, al = reg.random_motion(prior, 300, seed=9)
+    w = w * 0.1  # many slow samples, where the friction's shape shows
+    tau = np.asarray(inverse_dynamics(truth, th, w, al))
+    samples = pre.Samples(path="synthetic", t=np.arange(len(w)) * 1e-3, theta=np.asarray(th),
+                          omega=np.asarray(w), alpha=np.asarray(al), tau=tau,
+                          keep=np.ones((len(w), 2), bool), cutoff_hz=10.0, filter="none",
+                          decimation=1)
+    base = reg.base_parameters(prior)
+    fitted, base_vals, info = est.fit_friction_nonlinear([samples], prior, base,
+                                                         iterations=30)
+    fa = fitted.actuators
+    np.testing.assert_allclose(fa.coulomb_smoothing, [0.02, 0.03], rtol=1e-3)
+    np.testing.assert_allclose(fa.stribeck_velocity, [0.08, 0.12], rtol=1e-3)
+    np.testing.assert_allclose(fa.stribeck_static, [0.02, 0.015], rtol=1e-3)
+    np.testing.assert_allclose(fa.coulomb, truth.actuators.coulomb, rtol=1e-3)
+    assert a.stribeck_static.sum() == 0  # the prior had none
