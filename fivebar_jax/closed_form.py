@@ -129,9 +129,9 @@ def dynamics_terms(p, e2, e5, w2, w5):
     _, l2, l3, _, l5 = lengths
     r, m, inertia = p.com_distance, p.mass, p.inertia
     e3, e4 = directions(lengths, p.assembly_mode, e2, e5)
-    xp = array_namespace(p.com_angle)
-    cb, sb = xp.cos(p.com_angle), xp.sin(p.com_angle)
-    c2, c3, c4, c5 = (rotate(e, cb[i], sb[i]) for i, e in enumerate((e2, e3, e4, e5)))
+    beta = [p.com_angle[i] for i in range(4)]  # link by link: the fused kernel has no vectors
+    xp = array_namespace(beta[0])
+    c2, c3, c4, c5 = (rotate(e, xp.cos(b), xp.sin(b)) for e, b in zip((e2, e3, e4, e5), beta))
     j00, j01, j10, j11 = passive_jacobian(lengths, e2, e3, e4, e5)
     w3 = j00 * w2 + j01 * w5
     w4 = j10 * w2 + j11 * w5

@@ -148,9 +148,15 @@ def ctc_torque(model: FiveBarParams, gains: Gains, theta, omega, theta_ref, omeg
                alpha_ref, int_e):
     """The CTC torque (before saturation), (..., 2) [N m]:
     inverse_dynamics(model, theta, omega, alpha_ref + Kp e + Kv e_dot + Ki int_e)."""
-    e, e_dot = theta_ref - theta, omega_ref - omega
-    alpha_cmd = alpha_ref + gains.kp * e + gains.kv * e_dot + gains.ki * int_e
+    alpha_cmd = commanded_acceleration(gains, theta_ref - theta, omega_ref - omega, int_e,
+                                       alpha_ref)
     return inverse_dynamics(model, theta, omega, alpha_cmd)
+
+
+def commanded_acceleration(gains: Gains, e, e_dot, int_e, alpha_ref):
+    """alpha_ref + Kp e + Kv e_dot + Ki int_e [rad/s^2], joint by joint (element-wise: (..., 2)
+    arrays, or one joint's components with that joint's gains, as in ``fused``)."""
+    return alpha_ref + gains.kp * e + gains.kv * e_dot + gains.ki * int_e
 
 
 def saturate(model: FiveBarParams, tau):
@@ -158,9 +164,12 @@ def saturate(model: FiveBarParams, tau):
     return jnp.clip(tau, -lim, lim)
 
 
-def controller_step(model: FiveBarParams, gains: Gains, config: ControllerConfig,
-                    state: ControllerState, theta_measured, theta_ref, omega_ref, alpha_ref):
-    """One tick from an encoder reading; returns (new state, tau_cmd, tau_sat, tau_applied)."""
+def estimate_and_integrate(config: ControllerConfig, state: ControllerState, theta_measured,
+                           theta_ref):
+    """Steps 2-3 of the tick: (omega estimate, error e, anti-windup integral int_e).
+
+    Joint by joint (element-wise), so ``state`` and the angles may be (..., 2) arrays or one
+    joint's components (the fused kernel in ``fused`` calls it per joint)."""
     dt = config.dt
     a = config.filter_coefficient
     omega_raw = (theta_measured - state.theta_prev) / dt
@@ -170,6 +179,13 @@ def controller_step(model: FiveBarParams, gains: Gains, config: ControllerConfig
     int_e = jnp.where(wound, state.int_e,
                       jnp.clip(state.int_e + e * dt, -config.integral_limit,
                                config.integral_limit))
+    return omega, e, int_e
+
+
+def controller_step(model: FiveBarParams, gains: Gains, config: ControllerConfig,
+                    state: ControllerState, theta_measured, theta_ref, omega_ref, alpha_ref):
+    """One tick from an encoder reading; returns (new state, tau_cmd, tau_sat, tau_applied)."""
+    omega, _, int_e = estimate_and_integrate(config, state, theta_measured, theta_ref)
     tau_cmd = ctc_torque(model, gains, theta_measured, omega, theta_ref, omega_ref, alpha_ref,
                          int_e)
     tau_sat = saturate(model, tau_cmd) if config.saturate else tau_cmd

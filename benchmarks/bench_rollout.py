@@ -1,0 +1,361 @@
+"""Closed-loop CTC rollout throughput: this project's analytic JAX plant against its peers.
+
+A step is one 1 kHz control tick: encoder quantisation, velocity estimate from encoder
+differences, CTC with integral term and anti-windup, saturation, friction (in the model and
+in the plant) and the plant's integration. Standard configuration: semi-implicit Euler, one
+plant substep per tick; also RK4 with 4 substeps. Summary-only rollouts (``record=False``),
+so memory does not grow with the horizon.
+
+Peers, measured in the same run on the same machine:
+  * jax-f32 / jax-f64: ``fivebar_jax.rollout.rollout`` with ``AnalyticPlant`` (vmap over batch);
+  * mjx: the same controller driving ``plants.mjx.MJXPlant`` (MuJoCo XLA) on the same model;
+  * mujoco-c: MuJoCo's C engine through ``plants.mujoco_c`` (``mujoco.rollout``, threads=cores);
+  * numpy: a plain NumPy loop over ticks (vectorised over the batch) running the same
+    closed-form formulas (``closed_form`` works on NumPy arrays too);
+  * pallas-f32 / pallas-f64 (GPU backend only): ``fivebar_jax.fused.fused_summary_rollout``,
+    the whole horizon of a block of robots in one Pallas (Triton) kernel, plus a check of its
+    summaries against the CPU ``rollout`` of the same robots;
+plus the reverse-mode gradient d loss / d gains, with ``jax.checkpoint`` on each tick.
+
+    python benchmarks/bench_rollout.py --out benchmarks/results/rollout_cpu.json
+    python benchmarks/bench_rollout.py --peers pallas-f32,pallas-f64,jax-f32 \
+        --out benchmarks/results/rollout_gpu.json
+
+Compilation is timed apart from the runs (``compile_s`` per batch size, ``compile_seconds``
+per peer): the time budget counts only the timed runs, since XLA's GPU compile of the scan
+takes minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import fivebar_jax as fb
+from fivebar_jax import closed_form as cf
+from fivebar_jax import control as ctl
+from fivebar_jax import trajectories as tr
+from fivebar_jax.actuators import friction_torque
+from fivebar_jax.fused import fused_summary_rollout
+from fivebar_jax.plants.analytic import AnalyticPlant
+from fivebar_jax.rollout import rollout
+
+PARAMS = fb.FiveBarParams.virtual_robot()
+GAINS = ctl.Gains.paper_hardware()
+CONFIG = ctl.ControllerConfig()  # 1 kHz, quantised encoder, raw differenced velocity
+
+
+def reference(ticks, dtype):
+    traj = tr.circle(PARAMS, tr.ticks(ticks / 1000.0), period=4.0, ramp=0.5)
+    return tuple(jnp.asarray(x, dtype) for x in traj.reference)
+
+
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
+
+
+def jax_rollout_fn(dtype, integrator="euler", substeps=1, plant_factory=None, check=False):
+    """jit(vmap(rollout)) over initial offsets; returns f(offsets (B, 2), ref) -> (B,) sse."""
+    p = _cast(PARAMS, dtype)
+    g = _cast(GAINS, dtype)
+    plant = plant_factory(p) if plant_factory else AnalyticPlant(p, integrator, substeps)
+
+    def one(off, ref):
+        _, s = rollout(plant, p, g, ref, CONFIG, theta0=ref[0][0] + off, record=False,
+                       singularity_check=check)
+        return s.sse.sum()
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
+def pallas_rollout_fn(dtype, integrator="euler", substeps=1, check=False, block=128,
+                      num_warps=4):
+    """jit of the fused Pallas kernel over initial offsets; f(offsets (B, 2), ref) -> (B,) sse.
+    The params are closed over, so the kernel gets them as compiled-in constants."""
+    p = _cast(PARAMS, dtype)
+    g = _cast(GAINS, dtype)
+
+    def run(offs, ref):
+        s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
+                                  integrator=integrator, substeps=substeps,
+                                  singularity_check=check, block=block, num_warps=num_warps)
+        return s.sse.sum(-1)
+
+    return jax.jit(run)
+
+
+def pallas_check(dtype, ticks, batch=16, **kernel):
+    """Relative sse difference of the GPU kernel against ``rollout`` on the CPU backend for the
+    same robots. float64 should agree to ~1e-12; in float32 a one-ulp difference can move an
+    encoder reading by one count, after which the runs drift apart (chaotic, not a bug)."""
+    offs, ref = _offsets(batch, dtype), reference(ticks, dtype)
+    got = np.asarray(pallas_rollout_fn(dtype, **kernel)(offs, ref))
+
+    def one(p, g, off, ref):
+        _, s = rollout(AnalyticPlant(p, "euler", 1), p, g, ref, CONFIG, theta0=ref[0][0] + off,
+                       record=False, singularity_check=False)
+        return s.sse.sum()
+
+    args = jax.device_put((_cast(PARAMS, dtype), _cast(GAINS, dtype), offs, ref),
+                          jax.devices("cpu")[0])  # committed to the CPU: jit runs there
+    want = np.asarray(jax.jit(jax.vmap(one, in_axes=(None, None, 0, None)))(*args))
+    rel = np.abs(got - want) / np.abs(want)
+    out = {"batch": batch, "ticks": ticks, "max_rel_sse_diff": float(rel.max()),
+           "median_rel_sse_diff": float(np.median(rel))}
+    print(f"  check against CPU rollout: relative sse difference max {rel.max():.2e}, "
+          f"median {np.median(rel):.2e}", flush=True)
+    return out
+
+
+def grad_fn(dtype, remat=True):
+    """Reverse-mode d(sum of losses)/d gains of the batch, each tick checkpointed."""
+    p = _cast(PARAMS, dtype)
+    plant = AnalyticPlant(p, "euler", 1)
+
+    def loss(g, offs, ref):
+        def one(off):
+            _, s = rollout(plant, p, g, ref, CONFIG, theta0=ref[0][0] + off, record=False,
+                           singularity_check=False, remat=remat)
+            return s.sse.sum()
+        return jnp.sum(jax.vmap(one)(offs))
+
+    return jax.jit(jax.grad(loss))
+
+
+def numpy_rollout(offs, ref):
+    """The same tick in plain NumPy (float64), vectorised over the batch, looped over time."""
+    p = jax.tree_util.tree_map(np.asarray, PARAMS)
+    a = p.actuators
+    kp, kv, ki = (np.asarray(x) for x in (GAINS.kp, GAINS.kv, GAINS.ki))
+    th_ref, w_ref, a_ref = (np.asarray(x) for x in ref)
+    dt, q, lim = CONFIG.dt, 2 * np.pi / a.encoder_counts, a.torque_limit
+    th = th_ref[0] + offs
+    w = np.zeros_like(th)
+    prev = np.round(th / q) * q
+    integ = np.zeros_like(th)
+    cmd_prev = np.zeros_like(th)
+    sat_prev = np.zeros_like(th)
+    sse = np.zeros_like(th)
+
+    def terms(theta, omega):
+        e2 = (np.cos(theta[:, 0]), np.sin(theta[:, 0]))
+        e5 = (np.cos(theta[:, 1]), np.sin(theta[:, 1]))
+        return cf.dynamics_terms(p, e2, e5, omega[:, 0], omega[:, 1])
+
+    for k in range(th_ref.shape[0]):
+        meas = np.round(th / q) * q
+        west = (meas - prev) / dt
+        e = th_ref[k] - meas
+        wound = (cmd_prev != sat_prev) & (cmd_prev * e > 0)
+        integ = np.where(wound, integ, np.clip(integ + e * dt, -CONFIG.integral_limit,
+                                               CONFIG.integral_limit))
+        acc = a_ref[k] + kp * e + kv * (w_ref[k] - west) + ki * integ
+        m00, m01, m11, cw2, cw5, g2, g5 = terms(meas, west)
+        f = friction_torque(a, west)
+        cmd = np.stack([m00 * acc[:, 0] + m01 * acc[:, 1] + cw2 + g2,
+                        m01 * acc[:, 0] + m11 * acc[:, 1] + cw5 + g5], -1) + f
+        sat = np.clip(cmd, -lim, lim)
+        sse += (th_ref[k] - th) ** 2
+        m00, m01, m11, cw2, cw5, g2, g5 = terms(th, w)
+        rhs = sat - np.stack([cw2 + g2, cw5 + g5], -1) - friction_torque(a, w)
+        acc2, acc5 = cf.solve2(m00, m01, m11, rhs[:, 0], rhs[:, 1])
+        w = w + dt * np.stack([acc2, acc5], -1)
+        th = th + dt * w
+        prev, cmd_prev, sat_prev = meas, cmd, sat
+    return sse.sum(-1)
+
+
+def _time(fn, *args, repeats=3):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _offsets(batch, dtype):
+    return jnp.asarray(np.random.default_rng(0).normal(size=(batch, 2)) * 1e-3, dtype)
+
+
+def measure(name, make, batches, ticks, dtype, budget_s):
+    """Steps/s for each batch size until the timed runs of one size exceed the time budget or
+    memory runs out. ``make()`` returns a jitted f(offsets, ref); each size is compiled first
+    (ahead of time, timed as compile_s) and the budget counts only the timed runs."""
+    rows = []
+    fn = make()
+    ref = reference(ticks, dtype)
+    for b in batches:
+        if rows and "steps_per_s" in rows[-1] and 3 * b * ticks / rows[-1]["steps_per_s"] > budget_s:
+            break  # the next size would take longer than the budget even at the same rate
+        try:
+            offs = _offsets(b, dtype)
+            t0 = time.perf_counter()
+            compiled = fn.lower(offs, ref).compile()
+            compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            sec, _ = _time(compiled, offs, ref, repeats=2)
+            total = time.perf_counter() - t0
+        except Exception as exc:  # out of memory etc.: the end of this peer's range
+            rows.append({"batch": b, "error": type(exc).__name__ + ": " + str(exc)[:120]})
+            print(f"  {name:18s} batch {b:>9d}: {type(exc).__name__}: {str(exc)[:2000]}",
+                  flush=True)
+            break
+        rows.append({"batch": b, "ticks": ticks, "seconds": sec, "steps_per_s": b * ticks / sec,
+                     "compile_s": compile_s})
+        print(f"  {name:18s} batch {b:>9d}: {b * ticks / sec:10.3g} steps/s "
+              f"({sec * 1e3:.1f} ms for {ticks} ticks; compile {compile_s:.1f} s)", flush=True)
+        if total > budget_s:
+            break
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="benchmarks/results/rollout.json")
+    ap.add_argument("--ticks", type=int, default=1000, help="horizon [ticks]")
+    ap.add_argument("--max-log2-batch", type=int, default=20)
+    ap.add_argument("--batches", help="comma-separated batch sizes for the XLA peers (jax-*, "
+                    "mjx), instead of powers of 4 up to 2^max-log2-batch (GPU compiles of "
+                    "the scan take minutes per size)")
+    ap.add_argument("--max-log2-batch-pallas", type=int, default=24,
+                    help="largest batch of the pallas peers (GPU only)")
+    ap.add_argument("--pallas-block", type=int, default=128,
+                    help="robots per Pallas program (a power of two)")
+    ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
+    ap.add_argument("--budget", type=float, default=20.0, help="seconds per peer and batch")
+    ap.add_argument("--grad-batch", type=int, default=4096)
+    ap.add_argument("--grad-ticks", type=int, default=5000, help="5 s at 1 kHz")
+    ap.add_argument("--peers", default="jax-f32,jax-f64,jax-f32-rk4x4,mjx,mujoco-c,numpy,grad")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    peers = args.peers.split(",")
+    batches = ([int(b) for b in args.batches.split(",")] if args.batches
+               else [2**k for k in range(0, args.max_log2_batch + 1, 2)])
+    pallas_batches = [2**k for k in range(0, args.max_log2_batch_pallas + 1, 2)]
+    dev = jax.devices()[0]
+    result = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                          "cpu_count": os.cpu_count(), "device": str(dev.device_kind),
+                          "backend": jax.default_backend(), "jax": jax.__version__},
+              "step": "1 kHz tick: quantisation, velocity estimate, CTC + integral, saturation, "
+                      "friction, plant integration", "peers": {}, "compile_seconds": {}}
+    f32, f64 = jnp.float32, jnp.float64
+    makers = {
+        "jax-f32": (lambda: jax_rollout_fn(f32), f32, batches),
+        "jax-f64": (lambda: jax_rollout_fn(f64), f64, batches),
+        "jax-f32-rk4x4": (lambda: jax_rollout_fn(f32, "rk4", 4), f32, batches),
+        "jax-f32-checks": (lambda: jax_rollout_fn(f32, check=True), f32, batches),
+    }
+    kernel = {"block": args.pallas_block, "num_warps": args.pallas_warps}
+    result["pallas_kernel"] = kernel
+    for name, dtype in (("pallas-f32", f32), ("pallas-f64", f64)):
+        if name not in peers:
+            continue
+        if jax.default_backend() == "gpu":
+            makers[name] = (lambda dtype=dtype: pallas_rollout_fn(dtype, **kernel), dtype,
+                            pallas_batches)
+        else:
+            result["peers"][name] = {"skipped": "the Pallas (Triton) kernel needs the GPU "
+                                                f"backend; this run has {jax.default_backend()}"}
+            print(f"{name}: skipped ({result['peers'][name]['skipped']})", flush=True)
+    if "mjx" in peers:
+        try:
+            from fivebar_jax.plants.mjx import MJXPlant
+
+            # MJX keeps its model in float64 when x64 is on: compare it with jax-f64
+            makers["mjx"] = (lambda: jax_rollout_fn(f64, plant_factory=MJXPlant.create), f64,
+                             batches if args.batches else batches[: max(1, len(batches) - 2)])
+        except ImportError as exc:
+            result["peers"]["mjx"] = {"skipped": str(exc)}
+    for name in peers:
+        if name in makers:
+            make, dtype, bs = makers[name]
+            print(f"{name}:", flush=True)
+            result["peers"][name] = measure(name, make, bs, args.ticks, dtype, args.budget)
+            compile_s = sum(r.get("compile_s", 0.0) for r in result["peers"][name])
+            result["compile_seconds"][name] = compile_s
+            print(f"  {name}: {compile_s:.1f} s of compilation (not in the budget)", flush=True)
+            if name.startswith("pallas") and any("steps_per_s" in r
+                                                 for r in result["peers"][name]):
+                try:
+                    check = pallas_check(dtype, args.ticks, **kernel)
+                except Exception as exc:
+                    check = {"error": type(exc).__name__ + ": " + str(exc)[:500]}
+                    print(f"  check failed: {check['error']}", flush=True)
+                result.setdefault("pallas_check", {})[name] = check
+            _write(args.out, result)
+    if "numpy" in peers:
+        print("numpy:", flush=True)
+        rows = []
+        for b in batches[:6]:
+            ref = reference(args.ticks, f64)
+            sec, _ = _time(numpy_rollout, np.asarray(_offsets(b, f64)), ref, repeats=1)
+            rows.append({"batch": b, "ticks": args.ticks, "seconds": sec,
+                         "steps_per_s": b * args.ticks / sec})
+            print(f"  numpy              batch {b:>9d}: {b * args.ticks / sec:10.3g} steps/s",
+                  flush=True)
+        result["peers"]["numpy"] = rows
+    if "grad" in peers:
+        print("gradient:", flush=True)
+        result["gradient"] = gradient_cost(f32, batch=args.grad_batch, ticks=args.grad_ticks)
+    _write(args.out, result)
+    plot(result, os.path.splitext(args.out)[0] + ".png")
+    print(f"wrote {args.out}")
+
+
+def _write(path, result):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(result, f, indent=2)
+
+
+def gradient_cost(dtype, batch, ticks):
+    """Reverse-mode gradient of a 5 s rollout vs the forward rollout, same batch and horizon."""
+    ref = reference(ticks, dtype)
+    offs = _offsets(batch, dtype)
+    fwd = jax_rollout_fn(dtype)
+    g32 = _cast(GAINS, dtype)
+    out = {"batch": batch, "ticks": ticks}
+    t_fwd, _ = _time(fwd, offs, ref)
+    out["forward_s"] = t_fwd
+    for remat in (True, False):
+        gf = grad_fn(dtype, remat)
+        mem = gf.lower(g32, offs, ref).compile().memory_analysis()
+        t_grad, _ = _time(gf, g32, offs, ref)
+        key = "remat" if remat else "no_remat"
+        out[key] = {"seconds": t_grad, "ratio_to_forward": t_grad / t_fwd,
+                    "temp_bytes": getattr(mem, "temp_size_in_bytes", None)}
+        print(f"  gradient ({key}): {t_grad / t_fwd:.2f} x forward, temp memory "
+              f"{(getattr(mem, 'temp_size_in_bytes', 0) or 0) / 2**20:.1f} MiB", flush=True)
+    return out
+
+
+def plot(result, path):
+    from fivebar_jax.reporting import plt, save_figure
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, rows in result["peers"].items():
+        if not isinstance(rows, list):
+            continue
+        ok = [r for r in rows if "steps_per_s" in r]
+        if ok:
+            ax.loglog([r["batch"] for r in ok], [r["steps_per_s"] for r in ok], "o-", label=name)
+    ax.set(xlabel="batch size", ylabel="closed-loop steps / s",
+           title=f"CTC rollout throughput ({result['machine']['device']})")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    save_figure(fig, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

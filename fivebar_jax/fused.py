@@ -1,0 +1,410 @@
+"""Fused summary-only closed-loop rollout: the whole horizon of a batch in one Pallas kernel.
+
+``rollout.rollout`` with ``record=False`` is a ``lax.scan`` over ticks; on a GPU each tick
+becomes tens of XLA kernels and the state goes through memory every tick. Here one Pallas
+program (Triton backend on GPU, ``interpret=True`` anywhere) takes a block of robots, keeps the
+plant state, the controller state and the summary accumulators of each robot in registers, and
+runs all T ticks in one loop (``scf.for``). The tick is the same as ``rollout`` with
+``AnalyticPlant(plant_params, integrator, substeps)`` and ``control.controller_step``: the
+dynamics are ``closed_form.dynamics_terms`` / ``solve2`` and ``actuators.friction_torque``
+evaluated on per-joint components, the controller's steps 2-4 are
+``control.estimate_and_integrate`` and ``control.commanded_acceleration``, the integrators are
+``plants.analytic``'s. Only the rounding of the encoder is written here (Triton has no
+round-to-nearest-even; ``round_half_even`` is bit-identical to ``jnp.round``).
+
+Inside the kernel every per-robot quantity is a (BLOCK,) array and every quantity shared by the
+batch a scalar, so the kernel uses only element-wise primitives, scalar and contiguous row
+loads, row stores and one loop (``TRITON_PRIMITIVES`` lists them; the tests check that the
+kernel lowers to Triton IR). Shared values that are concrete at trace time (e.g. params closed
+over by a jitted function) are compiled into the kernel as constants, so new values mean a new
+compile; pass them as jit arguments (loaded at run time) or batched to avoid that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import pallas as pl
+
+from fivebar_jax import closed_form as cf
+from fivebar_jax import control as ctl
+from fivebar_jax.actuators import friction_torque
+from fivebar_jax.params import ActuatorParams, FiveBarParams
+from fivebar_jax.plants.analytic import INTEGRATORS, _euler_step, _rk4_step
+from fivebar_jax.rollout import DIVERGENCE_RAD, SINGULARITY_MARGIN, Summary
+
+# Every primitive the kernel's jaxpr contains (checked by the tests against the Triton lowering
+# rules of the installed JAX).
+TRITON_PRIMITIVES = (
+    "get", "swap", "scan", "jit", "add", "sub", "mul", "div", "neg", "integer_pow", "max",
+    "min", "abs", "sqrt", "sin", "cos", "exp", "tanh", "floor", "eq", "ne", "gt", "lt", "and",
+    "or", "not", "select_n", "is_finite", "convert_element_type", "broadcast_in_dim",
+    "stop_gradient",
+)
+
+# Rows of the kernel's output, one (B,) array each.
+_SUMMARY_ROWS = ("sse2", "sse5", "max_error2", "max_error5", "sum_tau2_2", "sum_tau2_5",
+                 "max_tau2", "max_tau5", "saturated2", "saturated5", "min_type1", "min_type2",
+                 "failed")
+
+
+class _Joints(NamedTuple):
+    """A per-joint pair (joint 2, joint 5) of components, with the vector arithmetic the
+    integrators of ``plants.analytic`` use (pair + pair, scalar * pair)."""
+
+    j2: Any
+    j5: Any
+
+    def __add__(self, other):
+        return _Joints(self.j2 + other.j2, self.j5 + other.j5)
+
+    def __rmul__(self, k):
+        return _Joints(k * self.j2, k * self.j5)
+
+
+def round_half_even(x):
+    """Nearest integer, ties to even (what ``jnp.round`` does), from floor and compares only
+    (Triton lowers no round primitive). Exact: x - floor(x) and the parity test are exact."""
+    r = jnp.floor(x)
+    d = x - r
+    odd = (r - 2.0 * jnp.floor(0.5 * r)) == 1.0
+    return jnp.where((d > 0.5) | ((d == 0.5) & odd), r + 1.0, r)
+
+
+def encoder_reading(theta, resolution):
+    """``control.quantize`` with ``round_half_even``: the same expression, the same bits."""
+    return theta + jax.lax.stop_gradient(round_half_even(theta / resolution) * resolution
+                                         - theta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Packing: every parameter component is per robot (a row of B values, loaded as a (BLOCK,)
+# array), shared by the batch and traced (loaded as a scalar from one vector), or shared and
+# concrete (a constant compiled into the kernel: no load, no register, constant folding). The
+# constants enter as NumPy scalars of the kernel's dtype, never as Python floats: Pallas'
+# Triton lowering evaluates a transcendental function of a weakly typed float in float32.
+
+@dataclasses.dataclass(frozen=True)
+class _Slot:
+    kind: str  # "row", "shared" or "const"
+    index: int = -1
+    value: float = 0.0
+
+
+def _as_dtype(x, dtype):
+    """x in ``dtype``: a NumPy array when x is concrete (so it can become a kernel constant,
+    also while an outer jit traces), else a traced jax array."""
+    try:
+        return np.asarray(x, dtype)
+    except jax.errors.TracerArrayConversionError:
+        return jnp.asarray(x, dtype)
+
+
+class _Packer:
+    def __init__(self, dtype):
+        self.dtype = dtype
+        self.shared, self.rows, self.batch = [], [], None
+
+    def leaf(self, x, ndim, name):
+        """Slots of one leaf whose per-robot rank is ``ndim``: a nested tuple of _Slot in the
+        leaf's per-robot shape (a single _Slot for a scalar leaf)."""
+        x = _as_dtype(x, self.dtype)
+        if x.ndim == ndim + 1:
+            if self.batch is None:
+                self.batch = x.shape[0]
+            elif x.shape[0] != self.batch:
+                raise ValueError(f"{name}: batch axis of {x.shape[0]} robots, but another "
+                                 f"input has {self.batch}")
+            return self._split(x, ndim, batched=True)
+        if x.ndim != ndim:
+            raise ValueError(f"{name}: expected rank {ndim} (one robot) or {ndim + 1} (leading "
+                             f"batch axis), got shape {x.shape}")
+        return self._split(x, ndim, batched=False)
+
+    def _split(self, x, ndim, batched):
+        if ndim == 0:
+            if not batched and isinstance(x, (np.ndarray, np.generic)):
+                return _Slot("const", value=float(x))
+            store = self.rows if batched else self.shared
+            store.append(jnp.asarray(x))
+            return _Slot("row" if batched else "shared", index=len(store) - 1)
+        n = x.shape[1] if batched else x.shape[0]
+        return tuple(self._split(x[:, i] if batched else x[i], ndim - 1, batched)
+                     for i in range(n))
+
+    def tree(self, tree, reference, name):
+        """Slots for every leaf of ``tree``; per-robot ranks from the same leaf of
+        ``reference`` (a one-robot instance of the same pytree type)."""
+        leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        ref_leaves = jax.tree_util.tree_leaves(reference)
+        if len(leaves) != len(ref_leaves):
+            raise ValueError(f"{name}: expected {len(ref_leaves)} array leaves, got "
+                             f"{len(leaves)}")
+        slots = [self.leaf(x, np.ndim(r), name + jax.tree_util.keystr(path))
+                 for (path, x), r in zip(leaves, ref_leaves)]
+        return jax.tree_util.tree_unflatten(treedef, slots)
+
+
+def _gains_per_robot_rank(gains: ctl.Gains, dtype) -> ctl.Gains:
+    """Gains with scalar (both joints) entries broadcast to (2,); (B, 2) stays batched."""
+    def fix(name):
+        v = _as_dtype(getattr(gains, name), dtype)
+        if v.ndim == 0:
+            return np.broadcast_to(v, (2,)) if isinstance(v, np.ndarray) else jnp.broadcast_to(
+                v, (2,))
+        if v.shape[-1] != 2:
+            raise ValueError(f"gains.{name}: expected shape (2,) or (B, 2), got {v.shape}")
+        return v
+    return ctl.Gains(kp=fix("kp"), kv=fix("kv"), ki=fix("ki"))
+
+
+def _kernel_params(p: FiveBarParams) -> FiveBarParams:
+    """The four com_angle values as a tuple (``closed_form`` reads them link by link; a
+    stacked vector does not lower to Triton)."""
+    return p.replace(com_angle=tuple(p.com_angle[i] for i in range(len(p.com_angle))))
+
+
+def _joint(a: ActuatorParams, j: int) -> ActuatorParams:
+    return ActuatorParams(**{f.name: getattr(a, f.name)[j] for f in dataclasses.fields(a)})
+
+
+def _unit_vectors(th: _Joints):
+    """(e2, e5) = ((cos theta2, sin theta2), (cos theta5, sin theta5)), as in dynamics.py."""
+    e2 = (jnp.cos(th.j2), jnp.sin(th.j2))
+    e5 = (jnp.cos(th.j5), jnp.sin(th.j5))
+    return e2, e5
+
+
+# ---------------------------------------------------------------------------------------------
+# The kernel.
+
+def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
+            singularity_check, block, ticks, dtype):
+    refs = list(refs)
+    shared_ref = refs.pop(0) if has_shared else None
+    rows_ref = refs.pop(0) if has_rows else None
+    ref_ref, out_ref = refs
+
+    def load(slot: _Slot):
+        if slot.kind == "const":
+            return np.dtype(dtype).type(slot.value)
+        return shared_ref[slot.index] if slot.kind == "shared" else rows_ref[slot.index, :]
+
+    values = jax.tree_util.tree_map(load, slots)
+    plant, model = values["plant"], values["model"]
+    plant_k, model_k = _kernel_params(plant), _kernel_params(model)
+    plant_act = [_joint(plant.actuators, j) for j in (0, 1)]
+    model_act = [_joint(model.actuators, j) for j in (0, 1)]
+    g = values["gains"]
+    gains = [ctl.Gains(kp=g.kp[j], kv=g.kv[j], ki=g.ki[j]) for j in (0, 1)]
+    resolution, limit = values["resolution"], model.actuators.torque_limit
+    plant_lengths = tuple(plant.lengths)
+
+    def lanes(x):
+        return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
+
+    def accel(th: _Joints, w: _Joints, tau: _Joints) -> _Joints:
+        """forward_dynamics of the plant, per component."""
+        e2, e5 = _unit_vectors(th)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(plant_k, e2, e5, w.j2, w.j5)
+        rhs2 = tau.j2 - cw2 - g2 - friction_torque(plant_act[0], w.j2)
+        rhs5 = tau.j5 - cw5 - g5 - friction_torque(plant_act[1], w.j5)
+        return _Joints(*cf.solve2(m00, m01, m11, rhs2, rhs5))
+
+    def inverse(th: _Joints, w: _Joints, alpha: _Joints) -> _Joints:
+        """inverse_dynamics of the controller's model, per component."""
+        e2, e5 = _unit_vectors(th)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(model_k, e2, e5, w.j2, w.j5)
+        return _Joints(m00 * alpha.j2 + m01 * alpha.j5 + cw2 + g2
+                       + friction_torque(model_act[0], w.j2),
+                       m01 * alpha.j2 + m11 * alpha.j5 + cw5 + g5
+                       + friction_torque(model_act[1], w.j5))
+
+    def measure(th: _Joints) -> _Joints:
+        if not config.quantize:
+            return th
+        return _Joints(encoder_reading(th.j2, resolution[0]),
+                       encoder_reading(th.j5, resolution[1]))
+
+    sub = _rk4_step if integrator == "rk4" else _euler_step
+    h = config.dt / substeps
+
+    def tick(t, carry):
+        (th, w), cs, acc = carry
+        th_ref = _Joints(ref_ref[t, 0], ref_ref[t, 1])
+        w_ref = _Joints(ref_ref[t, 2], ref_ref[t, 3])
+        a_ref = _Joints(ref_ref[t, 4], ref_ref[t, 5])
+        th_m = measure(th)
+        omega, int_e, alpha = [], [], []
+        for j in (0, 1):
+            state_j = ctl.ControllerState(*(getattr(cs, f.name)[j]
+                                            for f in dataclasses.fields(cs)))
+            om_j, e_j, ie_j = ctl.estimate_and_integrate(config, state_j, th_m[j], th_ref[j])
+            alpha.append(ctl.commanded_acceleration(gains[j], e_j, w_ref[j] - om_j, ie_j,
+                                                    a_ref[j]))
+            omega.append(om_j)
+            int_e.append(ie_j)
+        omega, int_e = _Joints(*omega), _Joints(*int_e)
+        tau_cmd = inverse(th_m, omega, _Joints(*alpha))
+        if config.saturate:
+            tau_sat = _Joints(*(jnp.clip(tau_cmd[j], -limit[j], limit[j]) for j in (0, 1)))
+        else:
+            tau_sat = tau_cmd
+        tau_app = cs.tau_sat_prev if config.delay_ticks == 1 else tau_sat
+        cs = ctl.ControllerState(theta_prev=th_m, omega=omega, int_e=int_e,
+                                 tau_cmd_prev=tau_cmd, tau_sat_prev=tau_sat)
+        # rollout._update_summary, per component
+        err = _Joints(th_ref.j2 - th.j2, th_ref.j5 - th.j5)
+        min1, min2 = acc["min_type1"], acc["min_type2"]
+        if singularity_check:
+            e2, e5 = _unit_vectors(th)
+            e3, e4 = cf.directions(plant_lengths, plant.assembly_mode, e2, e5)
+            type1, type2 = cf.singularity(e2, e3, e4, e5)
+            min1, min2 = jnp.minimum(min1, type1), jnp.minimum(min2, type2)
+        bad = (~(jnp.isfinite(th.j2) & jnp.isfinite(th.j5))
+               | ((jnp.abs(err.j2) > DIVERGENCE_RAD) | (jnp.abs(err.j5) > DIVERGENCE_RAD))
+               | (min1 < SINGULARITY_MARGIN) | (min2 < SINGULARITY_MARGIN))
+        new = {"min_type1": min1, "min_type2": min2,
+               "failed": jnp.where(bad, 1.0, acc["failed"])}
+        for j, n in ((0, "2"), (1, "5")):
+            new["sse" + n] = acc["sse" + n] + err[j] ** 2
+            new["max_error" + n] = jnp.maximum(acc["max_error" + n], jnp.abs(err[j]))
+            new["sum_tau2_" + n] = acc["sum_tau2_" + n] + tau_app[j] ** 2
+            new["max_tau" + n] = jnp.maximum(acc["max_tau" + n], jnp.abs(tau_app[j]))
+            new["saturated" + n] = (acc["saturated" + n]
+                                    + (tau_cmd[j] != tau_sat[j]).astype(dtype))
+        # the plant over the tick (AnalyticPlant.step)
+        state = (th, w)
+        for _ in range(substeps):
+            state = sub(accel, state, tau_app, h)
+        return state, cs, new
+
+    th0 = _Joints(*(lanes(x) for x in values["theta0"]))
+    w0 = _Joints(*(lanes(x) for x in values["omega0"]))
+    th_m0 = measure(th0)
+    zero = _Joints(lanes(0.0), lanes(0.0))
+    cs0 = ctl.ControllerState(theta_prev=th_m0, omega=zero, int_e=zero, tau_cmd_prev=zero,
+                              tau_sat_prev=zero)
+    acc0 = {name: lanes(1.0 if name.startswith("min_type") else 0.0) for name in _SUMMARY_ROWS}
+
+    # lax.fori_loop with an int32 counter, written out: fori_loop's counter is int64 under
+    # jax_enable_x64, and 64-bit index arithmetic is slow on GPUs.
+    def counted(carry, _):
+        t, state = carry
+        return (t + 1, tick(t, state)), None
+
+    (_, (_, _, acc)), _ = jax.lax.scan(counted, (np.int32(0), ((th0, w0), cs0, acc0)), None,
+                                       length=ticks)
+    for k, name in enumerate(_SUMMARY_ROWS):
+        out_ref[k, :] = acc[name]
+
+
+def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarParams,
+                          gains: ctl.Gains, reference, config: ctl.ControllerConfig | None = None,
+                          theta0=None, omega0=None, integrator: str = "euler",
+                          substeps: int = 1, block: int = 128, num_warps: int = 4,
+                          singularity_check: bool = True, interpret: bool = False) -> Summary:
+    """Summary of the closed loop over the reference's ticks, the whole horizon in one kernel.
+
+    Same result as ``rollout(AnalyticPlant(plant_params, integrator, substeps), model_params,
+    gains, reference, config, theta0, omega0, record=False, singularity_check=...)[1]``,
+    vmapped over the batch. plant_params, model_params (FiveBarParams), gains (Gains: (2,) or
+    scalar entries), theta0, omega0 ((2,), default: on the reference at rest) may carry a leading
+    batch axis (B,) on any leaf (e.g. per-robot plant params for Monte Carlo, per-robot gains for
+    sweeps); reference = (theta_ref, omega_ref, alpha_ref), each (T, 2), shared by the batch.
+    Computed in the reference's dtype (float32 or float64); params are cast to it.
+
+    block: robots per kernel program (a power of two); the batch is padded to a multiple of it.
+    num_warps: Triton warps per program (GPU only). interpret=True runs the kernel through
+    Pallas' interpreter (any backend, e.g. the CPU tests).
+
+    Returns a ``rollout.Summary`` whose fields have a leading (B,) axis when any input is
+    batched, else the unbatched shapes of ``rollout``'s summary. Forward only: for gradients
+    use ``rollout`` (the kernel has no autodiff rule).
+    """
+    config = ctl.ControllerConfig() if config is None else config
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    if not (isinstance(substeps, int) and substeps >= 1):
+        raise ValueError(f"substeps must be an int >= 1, got {substeps}")
+    if not (isinstance(block, int) and block >= 1 and block & (block - 1) == 0):
+        raise ValueError(f"block must be a power of two, got {block}")
+    th_ref, w_ref, a_ref = (jnp.asarray(x) for x in reference)
+    dtype = th_ref.dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"reference must be floating point, got {dtype}")
+    if th_ref.ndim != 2 or th_ref.shape[1] != 2 or th_ref.shape[0] < 1:
+        raise ValueError(f"reference arrays must be (T, 2) with T >= 1, got {th_ref.shape}")
+    for x in (w_ref, a_ref):
+        if x.shape != th_ref.shape:
+            raise ValueError(f"reference arrays differ in shape: {th_ref.shape} vs {x.shape}")
+    ticks = th_ref.shape[0]
+    theta0 = th_ref[0] if theta0 is None else theta0
+    omega0 = np.zeros(2, dtype) if omega0 is None else omega0
+    model_actuators = jax.tree_util.tree_map(lambda x: _as_dtype(x, dtype),
+                                             model_params.actuators)
+
+    one_robot = FiveBarParams.paper()
+    packer = _Packer(dtype)
+    slots = {
+        "plant": packer.tree(plant_params, one_robot, "plant_params"),
+        "model": packer.tree(model_params, one_robot, "model_params"),
+        "gains": packer.tree(_gains_per_robot_rank(gains, dtype),
+                             ctl.Gains.paper_simulation(), "gains"),
+        "resolution": packer.leaf(model_actuators.encoder_resolution, 1,
+                                  "model_params.actuators.encoder_counts"),
+        "theta0": packer.leaf(theta0, 1, "theta0"),
+        "omega0": packer.leaf(omega0, 1, "omega0"),
+    }
+    batch = packer.batch
+    n = 1 if batch is None else batch
+    n_pad = -(-n // block) * block
+    inputs, in_specs = [], []
+    if packer.shared:
+        inputs.append(jnp.stack(packer.shared))
+        in_specs.append(pl.BlockSpec((len(packer.shared),), lambda i: (0,)))
+    if packer.rows:
+        rows = jnp.stack(packer.rows)
+        inputs.append(jnp.pad(rows, ((0, 0), (0, n_pad - n)), mode="edge"))
+        in_specs.append(pl.BlockSpec((len(packer.rows), block), lambda i: (0, i)))
+    inputs.append(jnp.concatenate([th_ref, w_ref, a_ref], axis=1).astype(dtype))
+    in_specs.append(pl.BlockSpec((ticks, 6), lambda i: (0, 0)))
+
+    kernel = functools.partial(
+        _kernel, slots=slots, has_shared=bool(packer.shared), has_rows=bool(packer.rows),
+        config=config, integrator=integrator, substeps=substeps,
+        singularity_check=singularity_check, block=block, ticks=ticks, dtype=dtype)
+    compiler_params = None
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        compiler_params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    out = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((len(_SUMMARY_ROWS), n_pad), dtype),
+        grid=(n_pad // block,),
+        in_specs=in_specs,
+        out_specs=pl.BlockSpec((len(_SUMMARY_ROWS), block), lambda i: (0, i)),
+        compiler_params=compiler_params,
+        interpret=interpret,
+        name="fused_summary_rollout",
+    )(*inputs)[:, :n]
+    row = dict(zip(_SUMMARY_ROWS, out))
+
+    def pair(a, b):
+        return jnp.stack([row[a], row[b]], axis=-1)
+
+    summary = Summary(
+        sse=pair("sse2", "sse5"), max_error=pair("max_error2", "max_error5"),
+        sum_tau2=pair("sum_tau2_2", "sum_tau2_5"), max_tau=pair("max_tau2", "max_tau5"),
+        saturated_ticks=pair("saturated2", "saturated5"), min_type1=row["min_type1"],
+        min_type2=row["min_type2"], failed=row["failed"] > 0.5,
+        ticks=jnp.full((n,), ticks, dtype))
+    if batch is None:
+        summary = jax.tree_util.tree_map(lambda x: x[0], summary)
+    return summary

@@ -1,0 +1,251 @@
+"""The fused Pallas rollout against ``rollout(..., record=False)``: the kernel runs through
+Pallas' interpreter here (no GPU), and its Triton lowering is built for CUDA without one."""
+
+import jax
+import jax.extend as jex
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fivebar_jax as fb
+from fivebar_jax import control as ctl
+from fivebar_jax import trajectories as tr
+from fivebar_jax.fused import TRITON_PRIMITIVES, fused_summary_rollout, round_half_even
+from fivebar_jax.plants.analytic import AnalyticPlant
+from fivebar_jax.rollout import rollout
+
+VIRTUAL = fb.FiveBarParams.virtual_robot()
+FIELDS = ("sse", "max_error", "sum_tau2", "max_tau", "saturated_ticks", "min_type1",
+          "min_type2", "failed", "ticks")
+
+
+def reference(seconds, dtype=jnp.float64, ramp=0.5):
+    traj = tr.circle(VIRTUAL, tr.ticks(seconds), period=4.0, ramp=ramp)
+    return tuple(jnp.asarray(x, dtype) for x in traj.reference)
+
+
+def perturbed_plants(rng, n):
+    """n plants around the virtual robot (Monte Carlo style), stacked on a leading axis;
+    non-zero centre-of-mass angles, payload and Stribeck friction so every term counts."""
+    p, a = VIRTUAL, VIRTUAL.actuators
+
+    def scale(x, rel):
+        x = np.asarray(x)
+        return jnp.asarray(x * (1 + rel * rng.uniform(-1, 1, (n,) + x.shape)))
+
+    return p.replace(
+        lengths=scale(p.lengths, 0.005), mass=scale(p.mass, 0.1),
+        inertia=scale(p.inertia, 0.1), com_distance=scale(p.com_distance, 0.05),
+        com_angle=jnp.asarray(rng.uniform(-0.05, 0.05, (n, 4))),
+        payload_mass=jnp.asarray(rng.uniform(0.0, 0.05, n)),
+        gravity=jnp.broadcast_to(p.gravity, (n, 2)),
+        actuators=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), a)
+        .replace(armature=scale(a.armature, 0.1), viscous=scale(a.viscous, 0.3),
+                 coulomb=scale(a.coulomb, 0.3),
+                 stribeck_static=jnp.asarray(rng.uniform(0.0, 0.02, (n, 2)))))
+
+
+def per_robot_gains(rng, n):
+    return ctl.Gains(kp=jnp.asarray(rng.uniform(60, 140, (n, 2))),
+                     kv=jnp.asarray(rng.uniform(200, 600, (n, 2))),
+                     ki=jnp.asarray(rng.uniform(0, 20, (n, 2))))
+
+
+def batched_rollout(plant, model, gains, ref, config, theta0, omega0, integrator, substeps,
+                    singularity_check, batch=None):
+    """jit(vmap(rollout)) over ``batch`` robots, every leaf without a batch axis broadcast to
+    one (the fused kernel gets the partly batched trees as they are); params are jit args."""
+    def one(plant, model, gains, theta0, omega0):
+        return rollout(AnalyticPlant(plant, integrator, substeps), model, gains, ref, config,
+                       theta0, omega0, record=False, singularity_check=singularity_check)[1]
+    args = (plant, model, gains, theta0, omega0)
+    if batch is None:
+        return jax.jit(one)(*args)
+    one_robot = (VIRTUAL, VIRTUAL, ctl.Gains.paper_hardware(), jnp.zeros(2), jnp.zeros(2))
+
+    def stacked(tree, ref_tree):
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        return jax.tree_util.tree_unflatten(treedef, [
+            x if np.ndim(x) > np.ndim(r) else jnp.broadcast_to(x, (batch,) + np.shape(x))
+            for x, r in zip(leaves, jax.tree_util.tree_leaves(ref_tree))])
+    return jax.jit(jax.vmap(one))(*map(stacked, args, one_robot))
+
+
+def fused(plant, model, gains, ref, config, theta0, omega0, integrator, substeps,
+          singularity_check, block, traced=True):
+    """The kernel through the interpreter. traced=True passes every input as a jit argument
+    (shared values are loaded in the kernel); traced=False calls it on concrete values (shared
+    values are compiled into the kernel as constants)."""
+    def fn(plant, model, gains, theta0, omega0):
+        return fused_summary_rollout(plant, model, gains, ref, config, theta0, omega0,
+                                     integrator=integrator, substeps=substeps, block=block,
+                                     singularity_check=singularity_check, interpret=True)
+    return (jax.jit(fn) if traced else fn)(plant, model, gains, theta0, omega0)
+
+
+def assert_summaries_equal(got, want, rtol):
+    for name in FIELDS:
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert g.shape == w.shape and g.dtype == w.dtype, name
+        if w.dtype == bool:
+            np.testing.assert_array_equal(g, w, err_msg=name)
+        else:
+            np.testing.assert_allclose(g, w, rtol=rtol, atol=0, err_msg=name)
+
+
+def test_round_half_even_is_jnp_round():
+    ties = np.arange(-6, 6) + 0.5
+    rng = np.random.default_rng(0)
+    for dtype in (np.float64, np.float32):
+        eps = np.finfo(dtype).eps
+        x = np.concatenate([
+            ties, np.nextafter(ties, np.inf), np.nextafter(ties, -np.inf),
+            [0.0, -0.0, 0.49999999999999994, -0.49999999999999994, 1e-30, -1e-30,
+             2.0 / eps, 2.0 / eps + 1, -2.0 / eps - 1, 3.5 / eps, np.inf, -np.inf],
+            rng.uniform(-2e5, 2e5, 20000), np.round(rng.uniform(-2e5, 2e5, 2000)) + 0.5,
+        ]).astype(dtype)
+        got = np.asarray(jax.jit(round_half_even)(jnp.asarray(x)))
+        np.testing.assert_array_equal(got, np.asarray(jnp.round(jnp.asarray(x))))
+
+
+def test_per_robot_plants_and_gains_euler_quantized_float64():
+    """Monte Carlo over plants, a gain sweep and initial errors at once; one robot starts
+    0.55 rad off so that the divergence flag is exercised; 5 robots in blocks of 4 (padding)."""
+    rng = np.random.default_rng(1)
+    n = 5
+    ref = reference(0.15)
+    plants, gains = perturbed_plants(rng, n), per_robot_gains(rng, n)
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 1e-3)
+    theta0 = theta0.at[0, 0].add(0.55)
+    omega0 = jnp.zeros(2)
+    cfg = ctl.ControllerConfig()  # quantised encoder, raw differences, no delay
+    args = (plants, VIRTUAL, gains, ref, cfg, theta0, omega0, "euler", 2, True)
+    want = batched_rollout(*args, batch=n)
+    got = fused(*args, block=4)
+    assert_summaries_equal(got, want, rtol=1e-12)
+    assert bool(want.failed[0]) and not np.any(np.asarray(want.failed[1:]))
+    assert np.all(np.asarray(want.min_type2) < 1.0)  # the singularity measures were taken
+
+
+def test_per_robot_models_rk4_filter_delay_saturation_float64():
+    """Per-robot controller models (torque limits low enough to saturate), RK4, low-pass
+    velocity, one tick of delay, no quantisation, per-robot initial rates."""
+    rng = np.random.default_rng(2)
+    n = 3
+    ref = reference(0.12, ramp=0.0)  # full speed from rest: large early errors
+    act = VIRTUAL.actuators
+    models = VIRTUAL.replace(actuators=jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, (n,) + x.shape), act).replace(
+        torque_limit=jnp.asarray(rng.uniform(0.3, 0.6, (n, 2))),
+        armature=jnp.asarray(np.asarray(act.armature) * rng.uniform(0.8, 1.2, (n, 2)))))
+    gains = ctl.Gains(kp=jnp.full(2, 400.0), kv=jnp.full(2, 40.0), ki=jnp.full(2, 400.0))
+    omega0 = jnp.asarray(rng.normal(size=(n, 2)) * 0.1)
+    cfg = ctl.ControllerConfig(quantize=False, velocity_cutoff_hz=50.0, delay_ticks=1,
+                               integral_limit=1.0)
+    args = (VIRTUAL, models, gains, ref, cfg, ref[0][0], omega0, "rk4", 1, False)
+    want = batched_rollout(*args, batch=n)
+    got = fused(*args, block=2)
+    assert_summaries_equal(got, want, rtol=1e-12)
+    assert np.all(np.max(np.asarray(want.saturated_ticks), axis=-1) > 0)  # every robot
+
+
+def test_one_robot_quantized_filtered_delayed_float64():
+    """No batch axis anywhere, concrete inputs (all compiled into the kernel as constants): the
+    summary has the shapes of rollout's."""
+    ref = reference(0.1)
+    cfg = ctl.ControllerConfig(velocity_cutoff_hz=30.0, delay_ticks=1)
+    args = (VIRTUAL, VIRTUAL, ctl.Gains.paper_hardware(), ref, cfg, ref[0][0] + 2e-3,
+            jnp.zeros(2), "euler", 1, True)
+    want = batched_rollout(*args)
+    got = fused(*args, block=1, traced=False)
+    assert got.sse.shape == (2,) and got.failed.shape == ()
+    assert_summaries_equal(got, want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("quantize", [False, True])
+def test_float32_matches_rollout(quantize):
+    """float32, per-robot gains and initial errors, params compiled in as constants. Without
+    quantisation the summaries agree to 1e-5. With it, a one-ulp difference (XLA contracts
+    a*b+c into an FMA in one program and not in the other) can move an encoder reading by one
+    count; the stable loop keeps the resulting difference small, not zero."""
+    rng = np.random.default_rng(3)
+    n = 6
+    ref = reference(0.2, jnp.float32)
+    p = VIRTUAL.astype(jnp.float32)
+    gains = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), per_robot_gains(rng, n))
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 1e-3, jnp.float32)
+    args = (p, p, gains, ref, ctl.ControllerConfig(quantize=quantize), theta0,
+            jnp.zeros(2, jnp.float32), "euler", 1, True)
+    want = batched_rollout(*args, batch=n)
+    got = fused(*args, block=4, traced=False)
+    assert got.sse.dtype == jnp.float32
+    if quantize:
+        np.testing.assert_allclose(np.asarray(got.sse), np.asarray(want.sse), rtol=5e-2)
+        np.testing.assert_array_equal(np.asarray(got.failed), np.asarray(want.failed))
+    else:
+        np.testing.assert_allclose(np.asarray(got.sse), np.asarray(want.sse), rtol=1e-5)
+        assert_summaries_equal(got, want, rtol=1e-5)
+
+
+def _primitives(jaxpr, names):
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                if isinstance(sub, jex.core.ClosedJaxpr):
+                    _primitives(sub.jaxpr, names)
+                elif isinstance(sub, jex.core.Jaxpr):
+                    _primitives(sub, names)
+    return names
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_kernel_lowers_to_triton_for_cuda(dtype):
+    """Every primitive in the kernel has a Triton lowering rule, and the whole kernel lowers
+    to Triton IR for CUDA (no GPU needed); both integrators, filter and delay on."""
+    from jax._src.pallas.triton import lowering
+
+    ref = reference(0.02, dtype)
+    p = VIRTUAL.astype(dtype)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
+    theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
+    rules = {str(k) for k in lowering.triton_lowering_rules}
+    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
+                                    perturbed_plants(np.random.default_rng(4), 300))
+    for integrator, substeps, cfg in (
+            ("euler", 1, ctl.ControllerConfig()),
+            ("rk4", 2, ctl.ControllerConfig(velocity_cutoff_hz=50.0, delay_ticks=1))):
+        def constants(theta0, ref, plant, model):  # shared params compiled in as constants
+            return fused_summary_rollout(p, p, gains, ref, cfg, theta0,
+                                         integrator=integrator, substeps=substeps)
+
+        def loaded(theta0, ref, plant, model):  # per-robot plants; shared model loaded
+            return fused_summary_rollout(plant, model, gains, ref, cfg, theta0,
+                                         integrator=integrator, substeps=substeps)
+
+        for fn, args in ((constants, (theta0, ref, None, None)),
+                         (loaded, (theta0, ref, plants, p))):
+            jaxpr = jax.make_jaxpr(fn)(*args)
+            (call,) = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "pallas_call"]
+            used = _primitives(call.params["jaxpr"], set())
+            assert used <= set(TRITON_PRIMITIVES) <= rules, used - rules
+            lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+            text = lowered.as_text()
+            assert "xla.gpu.triton" in text or "triton_kernel_call" in text
+
+
+def test_bad_inputs_are_rejected():
+    ref = reference(0.01)
+    g = ctl.Gains.paper_hardware()
+    with pytest.raises(ValueError, match="power of two"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, block=6, interpret=True)
+    with pytest.raises(ValueError, match="batch axis"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, per_robot_gains(np.random.default_rng(0), 3),
+                              ref, theta0=jnp.zeros((4, 2)), interpret=True)
+    with pytest.raises(ValueError, match="gains.kp"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g.replace(kp=jnp.ones(3)), ref, interpret=True)
+    with pytest.raises(ValueError, match="theta0"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, theta0=jnp.zeros((2, 2, 2)),
+                              interpret=True)
+    with pytest.raises(ValueError, match="integrator"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, integrator="midpoint", interpret=True)
