@@ -20,8 +20,11 @@ COMMANDS = {
                  "closed-loop CTC simulation; writes a log CSV, plots and a JSON summary"),
     "identify": ("fivebar_jax.commands.identify", "inertia, armature and friction from logs"),
     "excitation": ("fivebar_jax.commands.excitation", "optimised excitation reference CSV"),
-    "export": ("fivebar_jax.commands.export",
-               "write the gain file (+ C header, ROS 2 YAML) the robot loads"),
+    "tune": ("fivebar_jax.commands.tune", "tune Kp, Kv, Ki by gradients through closed-loop rollouts"),
+    "sweep": ("fivebar_jax.commands.sweep", "gain and trajectory sweeps: error vs speed, error-effort Pareto front"),
+    "montecarlo": ("fivebar_jax.commands.montecarlo", "batched closed-loop Monte Carlo under plant uncertainty"),
+    "export": ("fivebar_jax.commands.export", "write the gain file (+ C header, ROS 2 YAML) the robot loads"),
+    "export-mjcf": ("fivebar_jax.commands.export_mjcf", "write the robot's MuJoCo model (MJCF)"),
 }
 
 
