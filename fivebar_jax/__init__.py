@@ -1,7 +1,5 @@
 """fivebar-jax: differentiable model, computed-torque control and tuning of the five-bar robot."""
 
-import jax as _jax
-
 from fivebar_jax.params import (
     ActuatorParams,
     FiveBarParams,
@@ -27,3 +25,11 @@ from fivebar_jax.dynamics import dynamics_terms, forward_dynamics, inverse_dynam
 from fivebar_jax.actuators import friction_torque
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "ActuatorParams", "FiveBarParams", "ParamsError", "load_params", "save_params",
+    "validate_params", "KinematicsError", "check_configuration", "check_reachable",
+    "forward_kinematics", "inverse_acceleration_kinematics", "inverse_jacobian",
+    "inverse_kinematics", "jacobian", "passive_angles", "passive_rates", "singularity_measures",
+    "dynamics_terms", "forward_dynamics", "inverse_dynamics", "friction_torque",
+]

@@ -42,8 +42,8 @@ from fivebar_jax.rollout import DIVERGENCE_RAD, SINGULARITY_MARGIN, Summary
 # rules of the installed JAX).
 TRITON_PRIMITIVES = (
     "get", "swap", "scan", "jit", "add", "sub", "mul", "div", "neg", "integer_pow", "max",
-    "min", "abs", "sqrt", "sin", "cos", "exp", "tanh", "floor", "eq", "ne", "gt", "lt", "and",
-    "or", "not", "select_n", "is_finite", "convert_element_type", "broadcast_in_dim",
+    "min", "abs", "sqrt", "sin", "cos", "exp", "tanh", "floor", "eq", "ne", "gt", "lt", "ge",
+    "le", "and", "or", "not", "select_n", "is_finite", "convert_element_type", "broadcast_in_dim",
     "stop_gradient",
 )
 
@@ -267,8 +267,8 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
             type1, type2 = cf.singularity(e2, e3, e4, e5)
             min1, min2 = jnp.minimum(min1, type1), jnp.minimum(min2, type2)
         bad = (~(jnp.isfinite(th.j2) & jnp.isfinite(th.j5))
-               | ((jnp.abs(err.j2) > DIVERGENCE_RAD) | (jnp.abs(err.j5) > DIVERGENCE_RAD))
-               | (min1 < SINGULARITY_MARGIN) | (min2 < SINGULARITY_MARGIN))
+               | ~((jnp.abs(err.j2) <= DIVERGENCE_RAD) & (jnp.abs(err.j5) <= DIVERGENCE_RAD))
+               | ~(min1 >= SINGULARITY_MARGIN) | ~(min2 >= SINGULARITY_MARGIN))
         new = {"min_type1": min1, "min_type2": min2,
                "failed": jnp.where(bad, 1.0, acc["failed"])}
         for j, n in ((0, "2"), (1, "5")):

@@ -56,11 +56,12 @@ class Summary:
 
     @property
     def rms_error(self):
-        return jnp.sqrt(self.sse / self.ticks)
+        """(..., 2) [rad]; ``ticks`` broadcasts over the joint axis (also under vmap)."""
+        return jnp.sqrt(self.sse / self.ticks[..., None])
 
     @property
     def rms_tau(self):
-        return jnp.sqrt(self.sum_tau2 / self.ticks)
+        return jnp.sqrt(self.sum_tau2 / self.ticks[..., None])
 
 
 DIVERGENCE_RAD = 0.5  # a joint error beyond this counts as a failed (diverged) run
@@ -79,8 +80,9 @@ def _update_summary(s: Summary, geometry, theta, theta_ref, tau_cmd, tau_sat, ta
     sing = kin.singularity_measures(geometry, theta) if geometry is not None else None
     min1 = s.min_type1 if sing is None else jnp.minimum(s.min_type1, sing.type1)
     min2 = s.min_type2 if sing is None else jnp.minimum(s.min_type2, sing.type2)
-    bad = (~jnp.all(jnp.isfinite(theta)) | jnp.any(jnp.abs(err) > DIVERGENCE_RAD)
-           | (min1 < SINGULARITY_MARGIN) | (min2 < SINGULARITY_MARGIN))
+    # written as ~(x >= margin) so that a NaN measure (a loop that cannot close) counts too
+    bad = (~jnp.all(jnp.isfinite(theta)) | jnp.any(~(jnp.abs(err) <= DIVERGENCE_RAD))
+           | ~(min1 >= SINGULARITY_MARGIN) | ~(min2 >= SINGULARITY_MARGIN))
     return Summary(
         sse=s.sse + err**2,
         max_error=jnp.maximum(s.max_error, jnp.abs(err)),

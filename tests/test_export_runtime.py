@@ -7,7 +7,6 @@ build, and a bounded fuzzing run of the loader.
 The runtime is built once per module (Release) into a temporary folder."""
 
 import json
-import os
 import re
 import shutil
 import subprocess

@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import fivebar_jax as fb
 from fivebar_jax import control as ctl
@@ -214,3 +213,20 @@ def test_grad_wrt_armature_and_friction_matches_finite_differences():
     x0 = {"plant": {k: getattr(VIRTUAL.actuators, k) for k in fields},
           "model": {k: getattr(GRAD_MODEL.actuators, k) for k in fields[:2]}}
     _check_against_central_differences(f, x0, jax.grad(f)(x0))
+
+
+def test_batched_summary_metrics_and_unclosable_loop_is_a_failure():
+    traj = circle(p=VIRTUAL, seconds=0.1)
+    offs = jnp.array([[0.0, 0.0], [1e-3, -1e-3], [2e-3, 0.0]])
+    run = jax.vmap(lambda off: rollout(AnalyticPlant(VIRTUAL), VIRTUAL, ctl.Gains.paper_hardware(),
+                                       traj.reference, theta0=traj.theta[0] + off,
+                                       record=False)[1])
+    s = run(offs)
+    assert s.rms_error.shape == (3, 2) and s.rms_tau.shape == (3, 2)
+    np.testing.assert_allclose(s.rms_error, jnp.sqrt(s.sse / 100.0))
+    assert not bool(jnp.any(s.failed))
+    # singularity checks against a geometry whose loop cannot close give NaN measures: failed
+    short = VIRTUAL.replace(lengths=jnp.array([0.2, 0.15, 0.1, 0.1, 0.15]))
+    _, bad = rollout(AnalyticPlant(VIRTUAL), VIRTUAL, ctl.Gains.paper_hardware(),
+                     traj.reference, record=False, geometry=short)
+    assert bool(bad.failed)
