@@ -7,6 +7,9 @@ plant substep per tick; also RK4 with 4 substeps. Summary-only rollouts (``recor
 so memory does not grow with the horizon.
 
 Peers, measured in the same run on the same machine:
+  * fused-f32 / fused-f64 (and fused-f32-rk4x4): ``fivebar_jax.fused.fused_summary_rollout``
+    with implementation="xla", the tick written on per-joint (B,) rows, one XLA loop over the
+    ticks (the CPU path of the Monte Carlo);
   * jax-f32 / jax-f64: ``fivebar_jax.rollout.rollout`` with ``AnalyticPlant`` (vmap over batch);
   * mjx: the same controller driving ``plants.mjx.MJXPlant`` (MuJoCo XLA) on the same model;
   * mujoco-c: MuJoCo's C engine through ``plants.mujoco_c`` (``mujoco.rollout``, threads=cores);
@@ -15,7 +18,12 @@ Peers, measured in the same run on the same machine:
   * pallas-f32 / pallas-f64 (GPU backend only): ``fivebar_jax.fused.fused_summary_rollout``,
     the whole horizon of a block of robots in one Pallas (Triton) kernel, plus a check of its
     summaries against the CPU ``rollout`` of the same robots;
-plus the reverse-mode gradient d loss / d gains, with ``jax.checkpoint`` on each tick.
+plus the reverse-mode gradient d loss / d gains through the fused XLA body and through
+``rollout``, with and without ``jax.checkpoint`` on each tick, against the same path's forward.
+
+On the CPU the host is split into one XLA device per core (unless XLA_FLAGS already sets a
+count) and the JAX peers' batches are sharded over them; MJX and MuJoCo C run on one device
+(MuJoCo C uses its own thread pool, threads = cores).
 
     python benchmarks/bench_rollout.py --out benchmarks/results/rollout_cpu.json
     python benchmarks/bench_rollout.py --peers pallas-f32,pallas-f64,jax-f32 \
@@ -35,18 +43,23 @@ import platform
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={os.cpu_count()}")
 
-import fivebar_jax as fb
-from fivebar_jax import closed_form as cf
-from fivebar_jax import control as ctl
-from fivebar_jax import trajectories as tr
-from fivebar_jax.actuators import friction_torque
-from fivebar_jax.fused import fused_summary_rollout
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+import fivebar_jax as fb  # noqa: E402
+from fivebar_jax import closed_form as cf  # noqa: E402
+from fivebar_jax import control as ctl  # noqa: E402
+from fivebar_jax import trajectories as tr  # noqa: E402
+from fivebar_jax.actuators import friction_torque  # noqa: E402
+from fivebar_jax.fused import fused_summary_rollout  # noqa: E402
+from fivebar_jax.plants.analytic import AnalyticPlant  # noqa: E402
+from fivebar_jax.rollout import rollout  # noqa: E402
 
 PARAMS = fb.FiveBarParams.virtual_robot()
 GAINS = ctl.Gains.paper_hardware()
@@ -76,6 +89,21 @@ def jax_rollout_fn(dtype, integrator="euler", substeps=1, plant_factory=None, ch
     return jax.jit(jax.vmap(one, in_axes=(0, None)))
 
 
+def fused_xla_fn(dtype, integrator="euler", substeps=1, check=False):
+    """jit of the fused body as XLA over initial offsets; f(offsets (B, 2), ref) -> (B,) sse.
+    The params are closed over (compiled in as constants, as in the Pallas peer)."""
+    p = _cast(PARAMS, dtype)
+    g = _cast(GAINS, dtype)
+
+    def run(offs, ref):
+        s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
+                                  integrator=integrator, substeps=substeps,
+                                  singularity_check=check, implementation="xla")
+        return s.sse.sum(-1)
+
+    return jax.jit(run)
+
+
 def pallas_rollout_fn(dtype, integrator="euler", substeps=1, check=False, block=128,
                       num_warps=4):
     """jit of the fused Pallas kernel over initial offsets; f(offsets (B, 2), ref) -> (B,) sse.
@@ -86,7 +114,8 @@ def pallas_rollout_fn(dtype, integrator="euler", substeps=1, check=False, block=
     def run(offs, ref):
         s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
                                   integrator=integrator, substeps=substeps,
-                                  singularity_check=check, block=block, num_warps=num_warps)
+                                  singularity_check=check, block=block, num_warps=num_warps,
+                                  implementation="pallas")
         return s.sse.sum(-1)
 
     return jax.jit(run)
@@ -115,12 +144,19 @@ def pallas_check(dtype, ticks, batch=16, **kernel):
     return out
 
 
-def grad_fn(dtype, remat=True):
-    """Reverse-mode d(sum of losses)/d gains of the batch, each tick checkpointed."""
+def grad_fn(dtype, path, remat=True):
+    """Reverse-mode d(sum of the batch's sse)/d gains through ``path`` ("fused": the XLA body;
+    "rollout"); remat: ``jax.checkpoint`` on each tick. f(gains, offsets, ref) -> Gains."""
     p = _cast(PARAMS, dtype)
     plant = AnalyticPlant(p, "euler", 1)
 
     def loss(g, offs, ref):
+        if path == "fused":
+            s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
+                                      singularity_check=False, implementation="xla",
+                                      remat=remat)
+            return jnp.sum(s.sse)
+
         def one(off):
             _, s = rollout(plant, p, g, ref, CONFIG, theta0=ref[0][0] + off, record=False,
                            singularity_check=False, remat=remat)
@@ -184,11 +220,18 @@ def _time(fn, *args, repeats=3):
     return best, out
 
 
-def _offsets(batch, dtype):
-    return jnp.asarray(np.random.default_rng(0).normal(size=(batch, 2)) * 1e-3, dtype)
+def _offsets(batch, dtype, shard=True):
+    """(batch, 2) initial angle offsets [rad]; with shard=True split over every device when
+    the batch divides evenly (jit then partitions the whole rollout along the batch)."""
+    offs = jnp.asarray(np.random.default_rng(0).normal(size=(batch, 2)) * 1e-3, dtype)
+    devices = jax.devices()
+    if shard and len(devices) > 1 and batch % len(devices) == 0:
+        mesh = Mesh(np.asarray(devices), ("batch",))
+        offs = jax.device_put(offs, NamedSharding(mesh, PartitionSpec("batch")))
+    return offs
 
 
-def measure(name, make, batches, ticks, dtype, budget_s):
+def measure(name, make, batches, ticks, dtype, budget_s, shard=True):
     """Steps/s for each batch size until the timed runs of one size exceed the time budget or
     memory runs out. ``make()`` returns a jitted f(offsets, ref); each size is compiled first
     (ahead of time, timed as compile_s) and the budget counts only the timed runs."""
@@ -199,7 +242,7 @@ def measure(name, make, batches, ticks, dtype, budget_s):
         if rows and "steps_per_s" in rows[-1] and 3 * b * ticks / rows[-1]["steps_per_s"] > budget_s:
             break  # the next size would take longer than the budget even at the same rate
         try:
-            offs = _offsets(b, dtype)
+            offs = _offsets(b, dtype, shard)
             t0 = time.perf_counter()
             compiled = fn.lower(offs, ref).compile()
             compile_s = time.perf_counter() - t0
@@ -234,9 +277,13 @@ def main(argv=None):
                     help="robots per Pallas program (a power of two)")
     ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per peer and batch")
-    ap.add_argument("--grad-batch", type=int, default=4096)
+    ap.add_argument("--grad-batch", type=int, default=4096,
+                    help="batch of the gradient through the fused body")
+    ap.add_argument("--grad-batch-rollout", type=int, default=256,
+                    help="batch of the gradient through rollout (slower)")
     ap.add_argument("--grad-ticks", type=int, default=5000, help="5 s at 1 kHz")
-    ap.add_argument("--peers", default="jax-f32,jax-f64,jax-f32-rk4x4,mjx,mujoco-c,numpy,grad")
+    ap.add_argument("--peers", default="fused-f32,fused-f64,fused-f32-rk4x4,jax-f32,jax-f64,"
+                    "jax-f32-rk4x4,mjx,mujoco-c,numpy,grad")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     peers = args.peers.split(",")
@@ -251,6 +298,9 @@ def main(argv=None):
                       "friction, plant integration", "peers": {}, "compile_seconds": {}}
     f32, f64 = jnp.float32, jnp.float64
     makers = {
+        "fused-f32": (lambda: fused_xla_fn(f32), f32, batches),
+        "fused-f64": (lambda: fused_xla_fn(f64), f64, batches),
+        "fused-f32-rk4x4": (lambda: fused_xla_fn(f32, "rk4", 4), f32, batches),
         "jax-f32": (lambda: jax_rollout_fn(f32), f32, batches),
         "jax-f64": (lambda: jax_rollout_fn(f64), f64, batches),
         "jax-f32-rk4x4": (lambda: jax_rollout_fn(f32, "rk4", 4), f32, batches),
@@ -277,11 +327,20 @@ def main(argv=None):
                              batches if args.batches else batches[: max(1, len(batches) - 2)])
         except ImportError as exc:
             result["peers"]["mjx"] = {"skipped": str(exc)}
+    if "mujoco-c" in peers:
+        try:
+            from fivebar_jax.plants.mujoco_c import MuJoCoCPlant
+
+            makers["mujoco-c"] = (lambda: jax_rollout_fn(f64, plant_factory=MuJoCoCPlant.create),
+                                  f64, batches[: max(1, len(batches) - 2)])
+        except ImportError as exc:
+            result["peers"]["mujoco-c"] = {"skipped": str(exc)}
     for name in peers:
         if name in makers:
             make, dtype, bs = makers[name]
             print(f"{name}:", flush=True)
-            result["peers"][name] = measure(name, make, bs, args.ticks, dtype, args.budget)
+            result["peers"][name] = measure(name, make, bs, args.ticks, dtype, args.budget,
+                                            shard=name not in ("mjx", "mujoco-c"))
             compile_s = sum(r.get("compile_s", 0.0) for r in result["peers"][name])
             result["compile_seconds"][name] = compile_s
             print(f"  {name}: {compile_s:.1f} s of compilation (not in the budget)", flush=True)
@@ -307,7 +366,9 @@ def main(argv=None):
         result["peers"]["numpy"] = rows
     if "grad" in peers:
         print("gradient:", flush=True)
-        result["gradient"] = gradient_cost(f32, batch=args.grad_batch, ticks=args.grad_ticks)
+        result["gradient"] = {
+            path: gradient_cost(f32, path, batch=b, ticks=args.grad_ticks)
+            for path, b in (("fused", args.grad_batch), ("rollout", args.grad_batch_rollout))}
     _write(args.out, result)
     plot(result, os.path.splitext(args.out)[0] + ".png")
     print(f"wrote {args.out}")
@@ -319,24 +380,28 @@ def _write(path, result):
         json.dump(result, f, indent=2)
 
 
-def gradient_cost(dtype, batch, ticks):
-    """Reverse-mode gradient of a 5 s rollout vs the forward rollout, same batch and horizon."""
+def gradient_cost(dtype, path, batch, ticks):
+    """Reverse-mode gradient of a 5 s rollout vs the forward rollout of the same path, batch
+    and horizon; with the compiled program's temporary memory."""
     ref = reference(ticks, dtype)
     offs = _offsets(batch, dtype)
-    fwd = jax_rollout_fn(dtype)
+    fwd = fused_xla_fn(dtype) if path == "fused" else jax_rollout_fn(dtype)
     g32 = _cast(GAINS, dtype)
-    out = {"batch": batch, "ticks": ticks}
+    out = {"batch": batch, "ticks": ticks, "devices": len(jax.devices())}
     t_fwd, _ = _time(fwd, offs, ref)
     out["forward_s"] = t_fwd
+    out["forward_steps_per_s"] = batch * ticks / t_fwd
     for remat in (True, False):
-        gf = grad_fn(dtype, remat)
+        gf = grad_fn(dtype, path, remat)
         mem = gf.lower(g32, offs, ref).compile().memory_analysis()
-        t_grad, _ = _time(gf, g32, offs, ref)
+        t_grad, _ = _time(gf, g32, offs, ref, repeats=2)
         key = "remat" if remat else "no_remat"
+        temp = getattr(mem, "temp_size_in_bytes", None)
         out[key] = {"seconds": t_grad, "ratio_to_forward": t_grad / t_fwd,
-                    "temp_bytes": getattr(mem, "temp_size_in_bytes", None)}
-        print(f"  gradient ({key}): {t_grad / t_fwd:.2f} x forward, temp memory "
-              f"{(getattr(mem, 'temp_size_in_bytes', 0) or 0) / 2**20:.1f} MiB", flush=True)
+                    "steps_per_s": batch * ticks / t_grad, "temp_bytes": temp}
+        print(f"  gradient {path} ({key}), batch {batch}: {t_grad / t_fwd:.2f} x forward "
+              f"({batch * ticks / t_grad:.3g} steps/s), temp memory "
+              f"{(temp or 0) / 2**20:.1f} MiB", flush=True)
     return out
 
 

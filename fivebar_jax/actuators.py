@@ -5,6 +5,9 @@ All functions take ``ActuatorParams`` and broadcast over (..., 2) = (joint 2, jo
 
 from __future__ import annotations
 
+import jax
+import numpy as np
+
 from fivebar_jax.closed_form import array_namespace
 from fivebar_jax.params import ActuatorParams
 
@@ -22,8 +25,18 @@ def friction_torque(a: ActuatorParams, w):
     With stribeck_static = 0 (the default) this is viscous plus smoothed Coulomb friction.
     """
     xp = array_namespace(w)
-    breakaway = a.coulomb + a.stribeck_static * xp.exp(-((w / a.stribeck_velocity) ** 2))
+    breakaway = a.coulomb
+    if not _known_zero(a.stribeck_static):  # the hot loops skip exp when it cannot count
+        breakaway = breakaway + a.stribeck_static * xp.exp(-((w / a.stribeck_velocity) ** 2))
     return a.viscous * w + breakaway * smooth_sign(a, w)
+
+
+def _known_zero(x) -> bool:
+    """True when x is a concrete value (not traced) and every entry is 0."""
+    try:
+        return not np.any(np.asarray(x))
+    except jax.errors.TracerArrayConversionError:
+        return False
 
 
 def friction_power(a: ActuatorParams, w):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help). Keep in pipeline order.
@@ -50,7 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def one_cpu_device_per_core() -> None:
+    """Split the CPU into one XLA device per core (unless XLA_FLAGS already sets a count):
+    the batched commands shard their batches over ``jax.devices()``, and on the CPU XLA runs
+    one device's loop best on one core (README, "Rollout throughput"). Takes effect only before
+    JAX starts its CPU backend; GPUs are unaffected."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = (
+            f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+
+
 def main(argv=None) -> int:
+    one_cpu_device_per_core()
     parser = build_parser()
     args = parser.parse_args(argv)
     module = importlib.import_module(args._module)

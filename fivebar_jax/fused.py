@@ -1,10 +1,13 @@
-"""Fused summary-only closed-loop rollout: the whole horizon of a batch in one Pallas kernel.
+"""Fused summary-only closed-loop rollout: the whole horizon of a batch in one kernel body.
 
-``rollout.rollout`` with ``record=False`` is a ``lax.scan`` over ticks; on a GPU each tick
-becomes tens of XLA kernels and the state goes through memory every tick. Here one Pallas
-program (Triton backend on GPU, ``interpret=True`` anywhere) takes a block of robots, keeps the
-plant state, the controller state and the summary accumulators of each robot in registers, and
-runs all T ticks in one loop (``scf.for``). The tick is the same as ``rollout`` with
+``rollout.rollout`` with ``record=False`` is a ``lax.scan`` over ticks of (2,) vectors vmapped
+over the batch; XLA then splits each tick into tens of kernels that stack and slice (B, 2)
+arrays. Here the tick is written on per-joint components: every per-robot quantity is a (B,)
+array, so a tick is element-wise arithmetic on contiguous rows. The same body runs two ways
+(``IMPLEMENTATIONS``): as one Pallas program (Triton backend on GPU) per block of robots, which
+keeps the plant state, the controller state and the summary accumulators of each robot in
+registers and runs all T ticks in one loop (``scf.for``); or as a plain XLA loop over the ticks
+(any backend; the CPU path). The tick is the same as ``rollout`` with
 ``AnalyticPlant(plant_params, integrator, substeps)`` and ``control.controller_step``: the
 dynamics are ``closed_form.dynamics_terms`` / ``solve2`` and ``actuators.friction_torque``
 evaluated on per-joint components, the controller's steps 2-4 are
@@ -183,8 +186,22 @@ def _unit_vectors(th: _Joints):
 # ---------------------------------------------------------------------------------------------
 # The kernel.
 
+IMPLEMENTATIONS = ("xla", "pallas", "pallas-interpret")
+
+
+class _RowSink:
+    """Stands in for the output ref when the kernel body runs as plain XLA: collects the
+    (B,) rows that the kernel stores with ``out_ref[k, :] = row``."""
+
+    def __init__(self, n_rows):
+        self.rows = [None] * n_rows
+
+    def __setitem__(self, index, row):
+        self.rows[index[0]] = row
+
+
 def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
-            singularity_check, block, ticks, dtype):
+            singularity_check, block, ticks, dtype, remat=False):
     refs = list(refs)
     shared_ref = refs.pop(0) if has_shared else None
     rows_ref = refs.pop(0) if has_rows else None
@@ -298,6 +315,8 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
         t, state = carry
         return (t + 1, tick(t, state)), None
 
+    if remat:
+        counted = jax.checkpoint(counted)
     (_, (_, _, acc)), _ = jax.lax.scan(counted, (np.int32(0), ((th0, w0), cs0, acc0)), None,
                                        length=ticks)
     for k, name in enumerate(_SUMMARY_ROWS):
@@ -308,7 +327,8 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
                           gains: ctl.Gains, reference, config: ctl.ControllerConfig | None = None,
                           theta0=None, omega0=None, integrator: str = "euler",
                           substeps: int = 1, block: int = 128, num_warps: int = 4,
-                          singularity_check: bool = True, interpret: bool = False) -> Summary:
+                          singularity_check: bool = True,
+                          implementation: str | None = None, remat: bool = False) -> Summary:
     """Summary of the closed loop over the reference's ticks, the whole horizon in one kernel.
 
     Same result as ``rollout(AnalyticPlant(plant_params, integrator, substeps), model_params,
@@ -319,19 +339,30 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     sweeps); reference = (theta_ref, omega_ref, alpha_ref), each (T, 2), shared by the batch.
     Computed in the reference's dtype (float32 or float64); params are cast to it.
 
-    block: robots per kernel program (a power of two); the batch is padded to a multiple of it.
-    num_warps: Triton warps per program (GPU only). interpret=True runs the kernel through
-    Pallas' interpreter (any backend, e.g. the CPU tests).
+    implementation: how the kernel body runs (``IMPLEMENTATIONS``): "pallas", one Triton
+    program per block of robots (GPU); "xla", the same body as an XLA loop over the ticks on
+    (B,) arrays (any backend; on the CPU XLA vectorises each tick over the batch and splits it
+    over the cores); "pallas-interpret", Pallas' interpreter (any backend; slow, for tests).
+    Default: "pallas" on a GPU backend, else "xla".
+    block: robots per kernel program (a power of two; "pallas*" only); the batch is padded to a
+    multiple of it. num_warps: Triton warps per program ("pallas" only).
 
     Returns a ``rollout.Summary`` whose fields have a leading (B,) axis when any input is
-    batched, else the unbatched shapes of ``rollout``'s summary. Forward only: for gradients
-    use ``rollout`` (the kernel has no autodiff rule).
+    batched, else the unbatched shapes of ``rollout``'s summary. The "xla" implementation is
+    differentiable (e.g. d loss / d gains passed as jit arguments); remat=True checkpoints each
+    tick (``jax.checkpoint``), so reverse mode stores only the carry per tick. The Pallas
+    implementations are forward only (the kernel has no autodiff rule).
     """
     config = ctl.ControllerConfig() if config is None else config
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
     if not (isinstance(substeps, int) and substeps >= 1):
         raise ValueError(f"substeps must be an int >= 1, got {substeps}")
+    if implementation is None:
+        implementation = "pallas" if jax.default_backend() == "gpu" else "xla"
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}, "
+                         f"got {implementation!r}")
     if not (isinstance(block, int) and block >= 1 and block & (block - 1) == 0):
         raise ValueError(f"block must be a power of two, got {block}")
     th_ref, w_ref, a_ref = (jnp.asarray(x) for x in reference)
@@ -363,7 +394,8 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     }
     batch = packer.batch
     n = 1 if batch is None else batch
-    n_pad = -(-n // block) * block
+    xla = implementation == "xla"
+    n_pad = n if xla else -(-n // block) * block
     inputs, in_specs = [], []
     if packer.shared:
         inputs.append(jnp.stack(packer.shared))
@@ -378,22 +410,28 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     kernel = functools.partial(
         _kernel, slots=slots, has_shared=bool(packer.shared), has_rows=bool(packer.rows),
         config=config, integrator=integrator, substeps=substeps,
-        singularity_check=singularity_check, block=block, ticks=ticks, dtype=dtype)
-    compiler_params = None
-    if not interpret:
-        from jax.experimental.pallas import triton as plgpu
+        singularity_check=singularity_check, block=n_pad if xla else block, ticks=ticks,
+        dtype=dtype, remat=remat and xla)
+    if xla:  # the arrays themselves stand in for the kernel's refs
+        rows_out = _RowSink(len(_SUMMARY_ROWS))
+        kernel(*inputs, rows_out)
+        out = jnp.stack(rows_out.rows)
+    else:
+        compiler_params = None
+        if implementation == "pallas":
+            from jax.experimental.pallas import triton as plgpu
 
-        compiler_params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    out = pl.pallas_call(
-        kernel,
-        out_shape=jax.ShapeDtypeStruct((len(_SUMMARY_ROWS), n_pad), dtype),
-        grid=(n_pad // block,),
-        in_specs=in_specs,
-        out_specs=pl.BlockSpec((len(_SUMMARY_ROWS), block), lambda i: (0, i)),
-        compiler_params=compiler_params,
-        interpret=interpret,
-        name="fused_summary_rollout",
-    )(*inputs)[:, :n]
+            compiler_params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+        out = pl.pallas_call(
+            kernel,
+            out_shape=jax.ShapeDtypeStruct((len(_SUMMARY_ROWS), n_pad), dtype),
+            grid=(n_pad // block,),
+            in_specs=in_specs,
+            out_specs=pl.BlockSpec((len(_SUMMARY_ROWS), block), lambda i: (0, i)),
+            compiler_params=compiler_params,
+            interpret=implementation == "pallas-interpret",
+            name="fused_summary_rollout",
+        )(*inputs)[:, :n]
     row = dict(zip(_SUMMARY_ROWS, out))
 
     def pair(a, b):

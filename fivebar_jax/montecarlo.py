@@ -3,9 +3,11 @@
 Each rollout i draws its plant from ``jax.random.fold_in(PRNGKey(seed), i)`` alone (masses,
 inertias, armature, friction, payload at P, optional encoder noise, optional extra tick of
 actuation delay), so the statistics depend on (seed, n) only, not on the number of devices or
-the order of evaluation (up to round-off where XLA vectorises a batch differently). Batches are chunked (bounded memory) and each
-chunk is sharded over all devices along its batch axis with ``jax.sharding`` (one code path
-for one or many devices).
+the order of evaluation (up to round-off where XLA vectorises a batch differently). Batches
+are chunked (bounded memory) and each chunk is sharded over all devices along its batch axis
+with ``jax.sharding`` (one code path for one or many devices). Studies without encoder noise
+or random delay run through the fused kernel body (``fused.fused_summary_rollout``: Pallas on
+a GPU, a component-wise XLA loop elsewhere); the others through ``rollout.rollout``.
 
 The uncertainty model (``Uncertainty``, ``UncertainPlant``) is shared with robust tuning.
 """
@@ -190,15 +192,21 @@ def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
         sse, max_err = jnp.sum(err**2, 0), jnp.max(jnp.abs(err), 0)
     else:
         sse, max_err = s.sse, s.max_error
+    return _metrics(setup, s, sse, max_err)
+
+
+def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
+    """The metrics of ``rollout_metrics`` from a summary (sse, max_err: (..., 2) of the true
+    angle); any leading batch axes carry through."""
     min_sing = jnp.minimum(s.min_type1, s.min_type2)
     left = ~jnp.isfinite(min_sing)  # the loop could not close: outside the workspace
-    diverged = (~jnp.all(jnp.isfinite(sse)) | jnp.any(max_err > ro.DIVERGENCE_RAD)) & ~left
+    diverged = (~jnp.all(jnp.isfinite(sse), -1) | jnp.any(max_err > ro.DIVERGENCE_RAD, -1)) & ~left
     near_sing = (min_sing < ro.SINGULARITY_MARGIN) & ~left & ~diverged
     return {
-        "rms_error": jnp.sqrt(jnp.sum(sse) / (2.0 * s.ticks)),
-        "max_error": jnp.max(max_err),
-        "peak_torque": jnp.max(s.max_tau),
-        "saturation_time": jnp.max(s.saturated_ticks) * setup.config.dt,
+        "rms_error": jnp.sqrt(jnp.sum(sse, -1) / (2.0 * s.ticks)),
+        "max_error": jnp.max(max_err, -1),
+        "peak_torque": jnp.max(s.max_tau, -1),
+        "saturation_time": jnp.max(s.saturated_ticks, -1) * setup.config.dt,
         "min_singularity": min_sing,
         "diverged": diverged,
         "left_workspace": left,
@@ -207,9 +215,46 @@ def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
     }
 
 
+def fused_applies(setup: MonteCarloSetup) -> bool:
+    """Whether ``fused_metrics`` can run the study: no encoder noise and no random delay (the
+    fused kernel has neither); the nominal geometry is then the one every plant shares."""
+    return setup.uncertainty.sensor_noise_counts == 0 and setup.uncertainty.delay_probability == 0
+
+
+def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
+    """``rollout_metrics`` for a batch of keys (B,) in one ``fused.fused_summary_rollout``:
+    the same plants (drawn from the same keys), the same metrics, (B,) each. Only for setups
+    where ``fused_applies``."""
+    from fivebar_jax.fused import fused_summary_rollout
+
+    plants = sample_plant_batch(jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys),
+                                setup.nominal, setup.uncertainty)
+    s = fused_summary_rollout(plants, setup.model, setup.gains, setup.reference, setup.config,
+                              integrator=setup.integrator, substeps=setup.substeps)
+    return _metrics(setup, s, s.sse, s.max_error)
+
+
+def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
+    """``sample_plant_params`` for each of the keys (B,): the sampled leaves get a leading (B,)
+    axis, the others (geometry, gravity, ...) stay shared."""
+    b = jax.vmap(lambda k: sample_plant_params(k, nominal, unc))(keys)
+    a = b.actuators
+    return nominal.replace(
+        mass=b.mass, inertia=b.inertia, com_distance=b.com_distance,
+        payload_mass=b.payload_mass,
+        actuators=nominal.actuators.replace(armature=a.armature, viscous=a.viscous,
+                                            coulomb=a.coulomb))
+
+
 @functools.lru_cache(maxsize=None)
-def _sharded_runner(devices: tuple, fn):
-    """jit(vmap(fn over rollout indices)) with the index batch sharded over ``devices``
+def _over_keys(fn):
+    """A batch function (setup, keys (B,)) -> fn(setup, key) for each key (vmapped)."""
+    return lambda setup, keys: jax.vmap(lambda k: fn(setup, k))(keys)
+
+
+@functools.lru_cache(maxsize=None)
+def _sharded_runner(devices: tuple, batch_fn):
+    """jit(batch_fn over rollout indices) with the index batch sharded over ``devices``
     (cached, so repeated studies of one shape compile once)."""
     mesh = Mesh(np.asarray(devices), ("batch",))
     batch = NamedSharding(mesh, PartitionSpec("batch"))
@@ -217,7 +262,7 @@ def _sharded_runner(devices: tuple, fn):
 
     def run(setup, seed, idx):
         key = jax.random.fold_in(jax.random.PRNGKey(0), seed)
-        return jax.vmap(lambda i: fn(setup, jax.random.fold_in(key, i)))(idx)
+        return batch_fn(setup, jax.vmap(lambda i: jax.random.fold_in(key, i))(idx))
 
     jitted = jax.jit(run, in_shardings=(replicated, replicated, batch), out_shardings=batch)
     return jitted, batch, replicated
@@ -230,15 +275,29 @@ def _chunks(n, chunk, n_dev):
         yield np.minimum(idx, n - 1), min(chunk, n - start)
 
 
-def map_rollouts(setup: MonteCarloSetup, n: int, seed: int = 0, chunk_size: int = 512,
-                 devices=None, fn=rollout_metrics, progress=None) -> dict:
+def default_chunk_size(setup: MonteCarloSetup) -> int:
+    """Rollouts per chunk: 8192 on the fused path (its memory is a few (B,) rows), 512 on the
+    general one (with encoder noise it records whole traces)."""
+    return 8192 if fused_applies(setup) else 512
+
+
+def map_rollouts(setup: MonteCarloSetup, n: int, seed: int = 0, chunk_size: int | None = None,
+                 devices=None, fn=None, progress=None) -> dict:
     """fn(setup, key_i) for i in 0..n-1, chunked and sharded; returns numpy arrays (n, ...).
 
+    fn: a per-rollout function (vmapped over the chunk); default: the study's metrics, through
+    ``fused_metrics`` where ``fused_applies`` (the fast path), else ``rollout_metrics``.
     The last chunk is padded with copies of the last index (dropped afterwards), so every
-    chunk has one shape and compiles once. ``progress``: a tqdm bar to update per rollout.
+    chunk has one shape and compiles once. chunk_size: rollouts per chunk (default
+    ``default_chunk_size``). ``progress``: a tqdm bar to update per rollout.
     """
     devices = list(jax.devices()) if devices is None else list(devices)
-    runner, batch, replicated = _sharded_runner(tuple(devices), fn)
+    if fn is None and fused_applies(setup):
+        batch_fn = fused_metrics
+    else:
+        batch_fn = _over_keys(rollout_metrics if fn is None else fn)
+    chunk_size = default_chunk_size(setup) if chunk_size is None else chunk_size
+    runner, batch, replicated = _sharded_runner(tuple(devices), batch_fn)
     setup_r = jax.device_put(setup, replicated)
     seed_r = jax.device_put(jnp.asarray(seed, jnp.uint32), replicated)
     parts = []
@@ -278,7 +337,7 @@ def statistics(samples: dict) -> dict:
 def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gains: ctl.Gains,
                    n: int, seed: int = 0, reference=None, config=None,
                    uncertainty: Uncertainty | None = None, duration: float = 5.0,
-                   period: float = 4.0, chunk_size: int = 512, n_traces: int = 32,
+                   period: float = 4.0, chunk_size: int | None = None, n_traces: int = 32,
                    devices=None, dtype=None, integrator: str = "rk4", substeps: int = 1,
                    show_progress: bool = True) -> dict:
     """N closed-loop rollouts of the CTC (``model_params``, ``gains``, ``config``) on plants
@@ -294,7 +353,7 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
 
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ValueError(f"n must be a positive integer, got {n}")
-    if chunk_size < 1:
+    if chunk_size is not None and chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     config = ctl.ControllerConfig() if config is None else config
     uncertainty = Uncertainty() if uncertainty is None else uncertainty
@@ -310,6 +369,7 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
                             uncertainty=uncertainty, integrator=integrator, substeps=substeps)
     devices = list(jax.devices()) if devices is None else list(devices)
     ticks = int(reference[0].shape[0])
+    chunk_size = default_chunk_size(setup) if chunk_size is None else int(chunk_size)
 
     t0 = time.perf_counter()
     bar = progress(total=n, desc="montecarlo", unit="rollout", disable=not show_progress)
@@ -330,7 +390,8 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
         "settings": {"n": int(n), "seed": int(seed), "ticks": ticks, "rate_hz": config.rate_hz,
                      "duration_s": ticks * config.dt, "gains": ctl.Gains.to_dict(gains),
                      "uncertainty": uncertainty.to_dict(), "devices": len(devices),
-                     "device_kind": devices[0].platform, "chunk_size": int(chunk_size),
+                     "device_kind": devices[0].platform, "chunk_size": chunk_size,
+                     "path": "fused" if fused_applies(setup) else "rollout",
                      "dtype": str(jnp.asarray(reference[0]).dtype),
                      "controller": controller_dict(config)},
         "statistics": statistics(samples),

@@ -1,5 +1,6 @@
-"""The fused Pallas rollout against ``rollout(..., record=False)``: the kernel runs through
-Pallas' interpreter here (no GPU), and its Triton lowering is built for CUDA without one."""
+"""The fused rollout against ``rollout(..., record=False)``: the kernel body runs as plain XLA
+and through Pallas' interpreter here (no GPU), and its Triton lowering is built for CUDA
+without one."""
 
 import jax
 import jax.extend as jex
@@ -72,15 +73,19 @@ def batched_rollout(plant, model, gains, ref, config, theta0, omega0, integrator
 
 
 def fused(plant, model, gains, ref, config, theta0, omega0, integrator, substeps,
-          singularity_check, block, traced=True):
-    """The kernel through the interpreter. traced=True passes every input as a jit argument
-    (shared values are loaded in the kernel); traced=False calls it on concrete values (shared
-    values are compiled into the kernel as constants)."""
+          singularity_check, block, implementation, traced=True):
+    """The kernel body as XLA or through the interpreter. traced=True passes every input as a
+    jit argument (shared values are loaded in the kernel); traced=False calls it on concrete
+    values (shared values are compiled into the kernel as constants)."""
     def fn(plant, model, gains, theta0, omega0):
         return fused_summary_rollout(plant, model, gains, ref, config, theta0, omega0,
                                      integrator=integrator, substeps=substeps, block=block,
-                                     singularity_check=singularity_check, interpret=True)
+                                     singularity_check=singularity_check,
+                                     implementation=implementation)
     return (jax.jit(fn) if traced else fn)(plant, model, gains, theta0, omega0)
+
+
+IMPLEMENTATIONS = pytest.mark.parametrize("implementation", ["xla", "pallas-interpret"])
 
 
 def assert_summaries_equal(got, want, rtol):
@@ -108,7 +113,8 @@ def test_round_half_even_is_jnp_round():
         np.testing.assert_array_equal(got, np.asarray(jnp.round(jnp.asarray(x))))
 
 
-def test_per_robot_plants_and_gains_euler_quantized_float64():
+@IMPLEMENTATIONS
+def test_per_robot_plants_and_gains_euler_quantized_float64(implementation):
     """Monte Carlo over plants, a gain sweep and initial errors at once; one robot starts
     0.55 rad off so that the divergence flag is exercised; 5 robots in blocks of 4 (padding)."""
     rng = np.random.default_rng(1)
@@ -121,13 +127,14 @@ def test_per_robot_plants_and_gains_euler_quantized_float64():
     cfg = ctl.ControllerConfig()  # quantised encoder, raw differences, no delay
     args = (plants, VIRTUAL, gains, ref, cfg, theta0, omega0, "euler", 2, True)
     want = batched_rollout(*args, batch=n)
-    got = fused(*args, block=4)
+    got = fused(*args, block=4, implementation=implementation)
     assert_summaries_equal(got, want, rtol=1e-12)
     assert bool(want.failed[0]) and not np.any(np.asarray(want.failed[1:]))
     assert np.all(np.asarray(want.min_type2) < 1.0)  # the singularity measures were taken
 
 
-def test_per_robot_models_rk4_filter_delay_saturation_float64():
+@IMPLEMENTATIONS
+def test_per_robot_models_rk4_filter_delay_saturation_float64(implementation):
     """Per-robot controller models (torque limits low enough to saturate), RK4, low-pass
     velocity, one tick of delay, no quantisation, per-robot initial rates."""
     rng = np.random.default_rng(2)
@@ -144,12 +151,13 @@ def test_per_robot_models_rk4_filter_delay_saturation_float64():
                                integral_limit=1.0)
     args = (VIRTUAL, models, gains, ref, cfg, ref[0][0], omega0, "rk4", 1, False)
     want = batched_rollout(*args, batch=n)
-    got = fused(*args, block=2)
+    got = fused(*args, block=2, implementation=implementation)
     assert_summaries_equal(got, want, rtol=1e-12)
     assert np.all(np.max(np.asarray(want.saturated_ticks), axis=-1) > 0)  # every robot
 
 
-def test_one_robot_quantized_filtered_delayed_float64():
+@IMPLEMENTATIONS
+def test_one_robot_quantized_filtered_delayed_float64(implementation):
     """No batch axis anywhere, concrete inputs (all compiled into the kernel as constants): the
     summary has the shapes of rollout's."""
     ref = reference(0.1)
@@ -157,13 +165,14 @@ def test_one_robot_quantized_filtered_delayed_float64():
     args = (VIRTUAL, VIRTUAL, ctl.Gains.paper_hardware(), ref, cfg, ref[0][0] + 2e-3,
             jnp.zeros(2), "euler", 1, True)
     want = batched_rollout(*args)
-    got = fused(*args, block=1, traced=False)
+    got = fused(*args, block=1, implementation=implementation, traced=False)
     assert got.sse.shape == (2,) and got.failed.shape == ()
     assert_summaries_equal(got, want, rtol=1e-12)
 
 
+@IMPLEMENTATIONS
 @pytest.mark.parametrize("quantize", [False, True])
-def test_float32_matches_rollout(quantize):
+def test_float32_matches_rollout(quantize, implementation):
     """float32, per-robot gains and initial errors, params compiled in as constants. Without
     quantisation the summaries agree to 1e-5. With it, a one-ulp difference (XLA contracts
     a*b+c into an FMA in one program and not in the other) can move an encoder reading by one
@@ -177,7 +186,7 @@ def test_float32_matches_rollout(quantize):
     args = (p, p, gains, ref, ctl.ControllerConfig(quantize=quantize), theta0,
             jnp.zeros(2, jnp.float32), "euler", 1, True)
     want = batched_rollout(*args, batch=n)
-    got = fused(*args, block=4, traced=False)
+    got = fused(*args, block=4, implementation=implementation, traced=False)
     assert got.sse.dtype == jnp.float32
     if quantize:
         np.testing.assert_allclose(np.asarray(got.sse), np.asarray(want.sse), rtol=5e-2)
@@ -217,11 +226,13 @@ def test_kernel_lowers_to_triton_for_cuda(dtype):
             ("rk4", 2, ctl.ControllerConfig(velocity_cutoff_hz=50.0, delay_ticks=1))):
         def constants(theta0, ref, plant, model):  # shared params compiled in as constants
             return fused_summary_rollout(p, p, gains, ref, cfg, theta0,
-                                         integrator=integrator, substeps=substeps)
+                                         integrator=integrator, substeps=substeps,
+                                         implementation="pallas")
 
         def loaded(theta0, ref, plant, model):  # per-robot plants; shared model loaded
             return fused_summary_rollout(plant, model, gains, ref, cfg, theta0,
-                                         integrator=integrator, substeps=substeps)
+                                         integrator=integrator, substeps=substeps,
+                                         implementation="pallas")
 
         for fn, args in ((constants, (theta0, ref, None, None)),
                          (loaded, (theta0, ref, plants, p))):
@@ -238,14 +249,49 @@ def test_bad_inputs_are_rejected():
     ref = reference(0.01)
     g = ctl.Gains.paper_hardware()
     with pytest.raises(ValueError, match="power of two"):
-        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, block=6, interpret=True)
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, block=6)
+    with pytest.raises(ValueError, match="implementation"):
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, implementation="triton")
     with pytest.raises(ValueError, match="batch axis"):
         fused_summary_rollout(VIRTUAL, VIRTUAL, per_robot_gains(np.random.default_rng(0), 3),
-                              ref, theta0=jnp.zeros((4, 2)), interpret=True)
+                              ref, theta0=jnp.zeros((4, 2)))
     with pytest.raises(ValueError, match="gains.kp"):
-        fused_summary_rollout(VIRTUAL, VIRTUAL, g.replace(kp=jnp.ones(3)), ref, interpret=True)
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g.replace(kp=jnp.ones(3)), ref)
     with pytest.raises(ValueError, match="theta0"):
-        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, theta0=jnp.zeros((2, 2, 2)),
-                              interpret=True)
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, theta0=jnp.zeros((2, 2, 2)))
     with pytest.raises(ValueError, match="integrator"):
-        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, integrator="midpoint", interpret=True)
+        fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, integrator="midpoint")
+
+
+@pytest.mark.parametrize("remat", [False, True])
+def test_xla_gradient_matches_rollout_gradient(remat):
+    """d (sum of sse + 1e-3 sum of squared torque) / d gains through the "xla" body equals the
+    same gradient through ``rollout`` (float64, quantised encoder with its straight-through
+    gradient, filter, Stribeck friction and the integral term)."""
+    rng = np.random.default_rng(5)
+    n = 3
+    ref = reference(0.15)
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 2e-3)
+    cfg = ctl.ControllerConfig(velocity_cutoff_hz=80.0)
+    plant = VIRTUAL.replace(actuators=VIRTUAL.actuators.replace(
+        stribeck_static=jnp.asarray([0.01, 0.02])))
+
+    def loss_fused(g):
+        s = fused_summary_rollout(plant, VIRTUAL, g, ref, cfg, theta0, integrator="euler",
+                                  implementation="xla", remat=remat)
+        return jnp.sum(s.sse) + 1e-3 * jnp.sum(s.sum_tau2)
+
+    def loss_rollout(g):
+        def one(th0):
+            _, s = rollout(AnalyticPlant(plant, "euler", 1), VIRTUAL, g, ref, cfg, th0,
+                           record=False)
+            return jnp.sum(s.sse) + 1e-3 * jnp.sum(s.sum_tau2)
+        return jnp.sum(jax.vmap(one)(theta0))
+
+    g0 = ctl.Gains.paper_hardware()
+    got = jax.jit(jax.grad(loss_fused))(g0)
+    want = jax.jit(jax.grad(loss_rollout))(g0)
+    for name in ("kp", "kv", "ki"):
+        w = np.asarray(getattr(want, name))
+        assert np.all(np.abs(w) > 0), name  # every gain moves the loss
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), w, rtol=1e-9, err_msg=name)

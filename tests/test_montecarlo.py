@@ -117,6 +117,36 @@ def test_same_seed_same_statistics_on_one_and_four_devices(robot, reference):
     assert stats["rms_error"]["p50"] == pytest.approx(np.percentile(s, 50))
 
 
+def test_fused_path_equals_the_rollout_path(robot, reference):
+    """Without encoder noise or random delay a study runs through the fused kernel body: the
+    same plants from the same keys and the same metrics as ``rollout_metrics``, here on 4
+    devices against 1; a loop that diverges (unstable at 1 kHz, no saturation) fails alike."""
+    unstable = ctl.Gains(kp=jnp.full(2, 100.0), kv=jnp.full(2, 2500.0), ki=jnp.full(2, 10.0))
+    unc = mc.Uncertainty(payload_mass=(0.0, 0.1))
+    for gains, config in ((TUNED, ctl.ControllerConfig()),
+                          (unstable, ctl.ControllerConfig(saturate=False))):
+        setup = mc.MonteCarloSetup(nominal=robot, model=robot, gains=gains,
+                                   reference=tuple(reference), config=config, uncertainty=unc,
+                                   integrator="rk4")
+        assert mc.fused_applies(setup)
+        fused = mc.map_rollouts(setup, 6, seed=3, chunk_size=4, devices=jax.devices()[:4])
+        general = mc.map_rollouts(setup, 6, seed=3, chunk_size=4, devices=jax.devices()[:1],
+                                  fn=mc.rollout_metrics)
+        assert fused.keys() == general.keys()
+        for name, want in general.items():
+            got = fused[name]
+            assert got.shape == want.shape == (6,), name
+            if want.dtype == bool:
+                np.testing.assert_array_equal(got, want, err_msg=name)
+            elif np.all(np.isfinite(want)):
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-15, err_msg=name)
+        assert np.all(fused["failed"]) == (gains is unstable)
+        if gains is TUNED:
+            assert np.ptp(fused["rms_error"]) > 0  # six different plants
+    noisy = setup.replace(uncertainty=mc.Uncertainty(sensor_noise_counts=1.0))
+    assert not mc.fused_applies(noisy)
+
+
 def test_failures_are_detected_and_classified(robot, reference):
     """Gains that are stable in continuous time but not at 1 kHz: without saturation the loop
     diverges; with it, it chatters at the torque limit (all saturated) but stays near the path.

@@ -33,7 +33,9 @@ def add_arguments(p):
                    help="encoder noise standard deviation [counts] (overrides the JSON)")
     p.add_argument("--delay-probability", type=float, default=None,
                    help="probability of one extra tick of actuation delay (overrides the JSON)")
-    p.add_argument("--chunk", type=int, default=512, help="rollouts per batch (memory bound)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="rollouts per batch (memory bound; default 8192 without encoder noise "
+                        "or random delay, else 512)")
     p.add_argument("--traces", type=int, default=32,
                    help="rollouts recorded in full for the error envelope")
     p.add_argument("--float32", action="store_true",
@@ -108,7 +110,7 @@ def run(args) -> int:
     for name in ("duration", "period"):
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name} must be > 0")
-    if args.chunk < 1 or args.traces < 0 or args.substeps < 1:
+    if (args.chunk is not None and args.chunk < 1) or args.traces < 0 or args.substeps < 1:
         raise ValueError("--chunk and --substeps must be >= 1, --traces >= 0")
     plant_p = resolve_params(args.params, None)
     model_p = resolve_params(args.model_params, plant_p)
