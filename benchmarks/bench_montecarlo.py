@@ -7,7 +7,7 @@ the host is split into one XLA device per core (unless XLA_FLAGS already says ot
 the sharded batch uses every core; on a GPU machine the same command runs on the GPU(s):
 
     python benchmarks/bench_montecarlo.py                      # 10,000 x 5 s, float64
-    python benchmarks/bench_montecarlo.py --float32 --chunk 10000   # e.g. on a GPU
+    python benchmarks/bench_montecarlo.py --float32            # e.g. on a GPU
 
 The time reported is the whole run: compilation (measured separately too) plus all chunks.
 """
@@ -37,7 +37,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--duration", type=float, default=5.0)
-    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="rollouts per chunk (default 8192, the library's on the fused path)")
     ap.add_argument("--float32", action="store_true")
     ap.add_argument("--gains", help="gains JSON (default: the tuned gains above)")
     ap.add_argument("--xla-devices", action="store_true",
@@ -57,13 +58,15 @@ def main():
     devices = jax.devices()
     # compile once on a chunk of the same shape (the jit cache serves the real run)
     t0 = time.perf_counter()
-    mc.run_montecarlo(p, p, gains, min(args.chunk, args.n), seed=1, duration=args.duration,
-                      chunk_size=args.chunk, n_traces=0, dtype=dtype, show_progress=False)
+    chunk = 8192 if args.chunk is None else args.chunk  # the library's default, fused path
+    first, _ = next(mc.chunks(args.n, chunk, len(devices)))
+    mc.run_montecarlo(p, p, gains, len(first), seed=1, duration=args.duration,
+                      chunk_size=chunk, n_traces=0, dtype=dtype, show_progress=False)
     warm = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     rep = mc.run_montecarlo(p, p, gains, args.n, seed=0, duration=args.duration,
-                            chunk_size=args.chunk, n_traces=0, dtype=dtype)
+                            chunk_size=chunk, n_traces=0, dtype=dtype)
     wall = time.perf_counter() - t0
     ticks = rep["settings"]["ticks"]
     stats = rep["statistics"]
@@ -71,7 +74,8 @@ def main():
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "devices": [str(d) for d in devices], "jax": jax.__version__},
         "n": args.n, "ticks_per_rollout": ticks, "dtype": rep["settings"]["dtype"],
-        "chunk": args.chunk, "compile_and_first_chunk_s": warm, "run_s": wall,
+        "chunk": rep["settings"]["chunk_size"], "path": rep["settings"]["path"],
+        "compile_and_first_chunk_s": warm, "run_s": wall,
         "total_s": warm + wall, "steps_per_s": args.n * ticks / wall,
         "gains": ctl.Gains.to_dict(gains), "uncertainty": rep["settings"]["uncertainty"],
         "statistics": stats,

@@ -273,6 +273,8 @@ def main(argv=None):
                     "the scan take minutes per size)")
     ap.add_argument("--max-log2-batch-pallas", type=int, default=24,
                     help="largest batch of the pallas peers (GPU only)")
+    ap.add_argument("--min-log2-batch-pallas", type=int, default=0,
+                    help="smallest batch of the pallas peers (e.g. for block/warp sweeps)")
     ap.add_argument("--pallas-block", type=int, default=128,
                     help="robots per Pallas program (a power of two)")
     ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
@@ -289,7 +291,8 @@ def main(argv=None):
     peers = args.peers.split(",")
     batches = ([int(b) for b in args.batches.split(",")] if args.batches
                else [2**k for k in range(0, args.max_log2_batch + 1, 2)])
-    pallas_batches = [2**k for k in range(0, args.max_log2_batch_pallas + 1, 2)]
+    pallas_batches = [2**k for k in range(args.min_log2_batch_pallas,
+                                          args.max_log2_batch_pallas + 1, 2)]
     dev = jax.devices()[0]
     result = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                           "cpu_count": os.cpu_count(), "device": str(dev.device_kind),

@@ -268,8 +268,11 @@ def _sharded_runner(devices: tuple, batch_fn):
     return jitted, batch, replicated
 
 
-def _chunks(n, chunk, n_dev):
-    chunk = max(n_dev, int(math.ceil(min(chunk, n) / n_dev)) * n_dev)
+def chunks(n, chunk, n_dev):
+    """Index chunks of one shape: as few as ``chunk`` allows, of equal size (so the padding of
+    the last one stays small), each a multiple of the device count."""
+    n_chunks = math.ceil(n / min(chunk, n))
+    chunk = max(n_dev, math.ceil(math.ceil(n / n_chunks) / n_dev) * n_dev)
     for start in range(0, n, chunk):
         idx = np.arange(start, start + chunk)
         yield np.minimum(idx, n - 1), min(chunk, n - start)
@@ -301,7 +304,7 @@ def map_rollouts(setup: MonteCarloSetup, n: int, seed: int = 0, chunk_size: int 
     setup_r = jax.device_put(setup, replicated)
     seed_r = jax.device_put(jnp.asarray(seed, jnp.uint32), replicated)
     parts = []
-    for idx, keep in _chunks(n, chunk_size, len(devices)):
+    for idx, keep in chunks(n, chunk_size, len(devices)):
         out = runner(setup_r, seed_r, jax.device_put(jnp.asarray(idx, jnp.int32), batch))
         parts.append(jax.tree.map(lambda x: np.asarray(x)[:keep], out))
         if progress is not None:
