@@ -114,22 +114,11 @@ def loop_residual_along(p, tau, theta0, settings=None):
     return np.asarray(jax.jit(lambda d, u: jax.lax.scan(tick, d, u)[1])(d0, tau))
 
 
-def random_states(p, n, seed=0, speed=2.0):
-    rng = np.random.default_rng(seed)
-    xy = np.stack([rng.uniform(-0.15, 0.35, 4 * n), rng.uniform(0.1, 0.45, 4 * n)], -1)
-    xy = xy[np.asarray(kin.reachability_margin(p, jnp.asarray(xy))) > 0.01]
-    th = kin.inverse_kinematics(p, jnp.asarray(xy))
-    s = kin.singularity_measures(p, th)
-    keep = (np.asarray(s.type1) > 0.1) & (np.asarray(s.type2) > 0.1)
-    th = np.asarray(th)[keep][:n]
-    return th, rng.normal(0.0, speed, th.shape)
-
-
 def forward_dynamics_check(p, n):
     """Relative errors of MuJoCo C's and MJX's constrained forward dynamics vs ours."""
     from mujoco import mjx
 
-    th, w = random_states(p, n, seed=5)
+    th, w = kin.sample_states(p, n, seed=5)
     tau = np.random.default_rng(6).uniform(-1.0, 1.0, th.shape)
     qpos, qvel = mjcf.assembled_qpos_qvel(p, th, w)
     a_an = np.asarray(dyn.forward_dynamics(p, jnp.asarray(th), jnp.asarray(w),

@@ -292,3 +292,23 @@ def check_configuration(p: FiveBarParams, th, margin: float = DEFAULT_SINGULARIT
         raise KinematicsError(
             f"configuration theta = ({th_np[i, 0]:.4f}, {th_np[i, 1]:.4f}) rad is near a "
             + " and a ".join(kinds))
+
+
+def sample_states(p: FiveBarParams, n: int, seed: int = 0, speed: float = 2.0,
+                  margin: float = 0.1, box=((-0.15, 0.35), (0.1, 0.45))):
+    """n random assembled states away from singularities, for checks against other models:
+    P uniform in ``box`` ((x_lo, x_hi), (y_lo, y_hi)) [m] and at least 1 cm inside the
+    workspace, working mode of ``p``, both singularity measures above ``margin``; rates
+    omega ~ N(0, speed^2) [rad/s]. Returns NumPy (theta, omega), each (n, 2)."""
+    rng = np.random.default_rng(seed)
+    (x_lo, x_hi), (y_lo, y_hi) = box
+    xy = np.stack([rng.uniform(x_lo, x_hi, 4 * n), rng.uniform(y_lo, y_hi, 4 * n)], -1)
+    xy = xy[np.asarray(reachability_margin(p, jnp.asarray(xy))) > 0.01]
+    th = inverse_kinematics(p, jnp.asarray(xy))
+    s = singularity_measures(p, th)
+    keep = (np.asarray(s.type1) > margin) & (np.asarray(s.type2) > margin)
+    th = np.asarray(th)[keep][:n]
+    if th.shape[0] < n:
+        raise ValueError(f"sample_states: only {th.shape[0]} of {n} states in the box are "
+                         "assembled and non-singular; widen the box or lower the margin")
+    return th, rng.normal(0.0, speed, th.shape)

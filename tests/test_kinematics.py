@@ -156,3 +156,17 @@ def test_singular_configurations_are_flagged():
         # with the paper's lengths |C - D| <= 0.5 < L3 + L4 always closes; shorten links 3, 4
         short = P.replace(lengths=jnp.array([0.2, 0.15, 0.1, 0.1, 0.15]))
         kin.check_configuration(short, jnp.array([0.0, jnp.pi]))
+
+
+def test_sample_states_are_assembled_non_singular_and_in_the_box():
+    p = fb.FiveBarParams.virtual_robot()
+    th, w = kin.sample_states(p, 500, seed=1, speed=3.0)
+    assert th.shape == w.shape == (500, 2)
+    s = kin.singularity_measures(p, jnp.asarray(th))
+    assert float(jnp.min(s.type1)) > 0.1 and float(jnp.min(s.type2)) > 0.1
+    xy = np.asarray(kin.forward_kinematics(p, jnp.asarray(th)))
+    assert np.all((xy[:, 0] >= -0.15) & (xy[:, 0] <= 0.35) & (xy[:, 1] >= 0.1)
+                  & (xy[:, 1] <= 0.45))
+    assert 2.5 < np.std(w) < 3.5
+    with pytest.raises(ValueError, match="non-singular"):
+        kin.sample_states(p, 50, box=((2.0, 2.1), (2.0, 2.1)))  # out of reach

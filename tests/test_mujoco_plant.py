@@ -26,20 +26,6 @@ from fivebar_jax.plants.analytic import AnalyticPlant
 from fivebar_jax.rollout import rollout
 
 
-def random_states(p, n, seed=0, speed=2.0):
-    """n assembled, non-singular states: P uniform in a box of the workspace, elbows out,
-    omega ~ N(0, speed^2) [rad/s]."""
-    rng = np.random.default_rng(seed)
-    xy = np.stack([rng.uniform(-0.15, 0.35, 4 * n), rng.uniform(0.1, 0.45, 4 * n)], -1)
-    xy = xy[np.asarray(kin.reachability_margin(p, jnp.asarray(xy))) > 0.01]
-    th = kin.inverse_kinematics(p, jnp.asarray(xy))
-    s = kin.singularity_measures(p, th)
-    keep = (np.asarray(s.type1) > 0.1) & (np.asarray(s.type2) > 0.1)
-    th = np.asarray(th)[keep][:n]
-    assert th.shape == (n, 2)
-    return th, rng.normal(0.0, speed, th.shape)
-
-
 def odd_robot():
     """Virtual robot with off-axis centres of mass, a payload and tilted gravity."""
     p = fb.FiveBarParams.virtual_robot()
@@ -77,7 +63,7 @@ def test_mujoco_kinematics_match_ours(name):
     p = ROBOTS[name]
     m = mjcf.mj_model(p)
     d = mujoco.MjData(m)
-    th, w = random_states(p, 200, seed=2)
+    th, w = kin.sample_states(p, 200, seed=2)
     qpos, qvel = (np.asarray(x) for x in mjcf.assembled_qpos_qvel(p, th, w))
     P = np.asarray(kin.forward_kinematics(p, jnp.asarray(th)))
     C, D = (np.asarray(x) for x in kin.knee_points(p, jnp.asarray(th)))
@@ -151,7 +137,7 @@ def test_mjcf_rejects_what_mujoco_cannot_model():
 @pytest.mark.parametrize("name", list(ROBOTS))
 def test_projected_dynamics_equal_analytic_at_10000_states(name):
     p = ROBOTS[name]
-    th, w = random_states(p, 10_000, seed=3)
+    th, w = kin.sample_states(p, 10_000, seed=3)
     qpos, qvel = mjcf.assembled_qpos_qvel(p, th, w)
     t0 = time.perf_counter()
     pr = projected.projected_dynamics(mjcf.mj_model(p), qpos, qvel)
@@ -173,7 +159,7 @@ def test_projection_sees_armature():
     """The armature reaches M_act on the actuated diagonal (and nowhere else)."""
     p = fb.FiveBarParams.virtual_robot()
     bare = p.replace(actuators=p.actuators.replace(armature=jnp.zeros(2)))
-    th, w = random_states(p, 20, seed=4)
+    th, w = kin.sample_states(p, 20, seed=4)
     qpos, qvel = mjcf.assembled_qpos_qvel(p, th, w)
     d_m = (projected.projected_dynamics(mjcf.mj_model(p), qpos, qvel).M
            - projected.projected_dynamics(mjcf.mj_model(bare), qpos, qvel).M)
@@ -189,7 +175,7 @@ def test_constrained_forward_dynamics_match_analytic(name):
     dry friction equals our tanh-smoothed one only where |omega| >> coulomb_smoothing, so the
     states have |omega| > 0.1 rad/s on both joints (tanh(10) = 1 - 4e-9)."""
     p = ROBOTS[name]
-    th, w = random_states(p, 12_000, seed=5)
+    th, w = kin.sample_states(p, 12_000, seed=5)
     fast = np.all(np.abs(w) > 0.1, axis=1)
     th, w = th[fast][:10_000], w[fast][:10_000]
     tau = np.random.default_rng(6).uniform(-1.0, 1.0, th.shape)

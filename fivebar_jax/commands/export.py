@@ -13,6 +13,9 @@ OUT_summary.json (values, stability margins kv kp / ki, provenance).
 
 from __future__ import annotations
 
+from fivebar_jax.commands._controller import (RUNTIME_DEFAULTS, add_controller_arguments,
+                                               controller_config)
+
 import os
 
 
@@ -23,14 +26,8 @@ def add_arguments(p):
     p.add_argument("--header", help="also write a C header with the values as static data")
     p.add_argument("--ros2-yaml", help="also write a ros2_control-style parameter YAML")
     p.add_argument("--summary", help="JSON summary (default: OUT without suffix + _summary.json)")
-    p.add_argument("--rate", type=float, help="control rate [Hz] (default 1000)")
-    p.add_argument("--velocity-cutoff", type=float,
-                   help="low-pass cut-off of the velocity estimate [Hz] (default: none)")
-    p.add_argument("--delay-ticks", type=int, choices=(0, 1), help="output delay (default 0)")
-    p.add_argument("--integral-limit", type=float, help="clamp of int e [rad s] (default 0.05)")
-    p.add_argument("--no-quantize", action="store_true",
-                   help="do not round angles to encoder counts in the controller")
-    p.add_argument("--no-saturate", action="store_true", help="do not clip at torque_limit")
+    add_controller_arguments(p, "the gains JSON's controller section (what `fivebar tune` "
+                                "tuned for), else " + RUNTIME_DEFAULTS)
     p.add_argument("--max-velocity", type=float, nargs=2, metavar=("W2", "W5"),
                    help="safety monitor: raw encoder velocity limit [rad/s] (default: rating)")
     p.add_argument("--singularity-margin", type=float,
@@ -78,19 +75,7 @@ def _config(d: dict, args):
     unknown = sorted(set(given) - set(fields))
     if unknown:
         raise ValueError(f"gains JSON: unknown controller setting(s) {unknown}")
-    kw = dict(given)
-    for name, value in (("rate_hz", args.rate), ("velocity_cutoff_hz", args.velocity_cutoff),
-                        ("delay_ticks", args.delay_ticks),
-                        ("integral_limit", args.integral_limit)):
-        if value is not None:
-            kw[name] = value
-    if args.no_quantize:
-        kw["quantize"] = False
-    if args.no_saturate:
-        kw["saturate"] = False
-    if kw.get("velocity_cutoff_hz") == 0:
-        kw["velocity_cutoff_hz"] = None
-    return ControllerConfig(**kw)
+    return controller_config(args, ControllerConfig(**given))
 
 
 def run(args) -> int:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 
+from fivebar_jax.commands._controller import add_controller_arguments, controller_config
+
 
 def add_arguments(p):
     p.add_argument("--out", default="runs/simulate", help="output folder (default %(default)s)")
@@ -35,12 +37,8 @@ def add_arguments(p):
                    "(default: the plant's; 'paper' or 'virtual' for the built-ins)")
     p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
     p.add_argument("--substeps", type=int, default=4, help="plant substeps per 1 kHz tick")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
-    p.add_argument("--quantize", action="store_true",
-                   help="quantise the angles to the encoder's counts (off for the paper's run)")
-    p.add_argument("--velocity-cutoff", type=float, default=None,
-                   help="low-pass cut-off on the differenced velocity [Hz]")
-    p.add_argument("--delay", type=int, choices=(0, 1), default=0, help="ticks of output delay")
+    add_controller_arguments(p, "1 kHz, exact angles (no quantisation, as in the paper's "
+                                "simulation), raw differenced velocity, no delay, saturation on")
 
 
 def resolve_params(spec, default):
@@ -116,9 +114,8 @@ def run(args) -> int:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.substeps < 1:
         raise ValueError(f"--substeps must be >= 1, got {args.substeps}")
-    config = ControllerConfig(rate_hz=args.rate, quantize=args.quantize,
-                              velocity_cutoff_hz=args.velocity_cutoff, delay_ticks=args.delay)
-    t = ticks(args.duration, args.rate)
+    config = controller_config(args, ControllerConfig(quantize=False))
+    t = ticks(args.duration, config.rate_hz)
     traj = make_trajectory(model_p, args, t)
     check_trajectory(model_p, traj)
 
@@ -138,16 +135,16 @@ def run(args) -> int:
     for k, name in enumerate(("theta", "omega", "alpha")):
         ref = traj.reference[k]
         cols[f"{name}2_ref"], cols[f"{name}5_ref"] = ref[:, 0], ref[:, 1]
-    meta = {"source": "fivebar simulate", "rate_hz": args.rate, "gains": gains.to_dict(),
+    meta = {"source": "fivebar simulate", "rate_hz": config.rate_hz, "gains": gains.to_dict(),
             "units": "SI", "robot_id": "analytic-plant", "controller": {
-                "quantize": args.quantize, "velocity_cutoff_hz": args.velocity_cutoff,
-                "delay_ticks": args.delay},
+                "quantize": config.quantize, "velocity_cutoff_hz": config.velocity_cutoff_hz,
+                "delay_ticks": config.delay_ticks},
             "plant_params": params_to_dict(plant_p)}
     write_log(log_path, cols, meta)
     figures = plots.run_figures(args.out, traj, trace, xy, plant_p.actuators.torque_limit)
     err = np.asarray(traj.theta - trace.theta)
     result = {
-        "trajectory": args.trajectory, "duration_s": args.duration, "rate_hz": args.rate,
+        "trajectory": args.trajectory, "duration_s": args.duration, "rate_hz": config.rate_hz,
         "gains": gains.to_dict(),
         "max_joint_error_rad": np.abs(err).max(0),
         "rms_joint_error_rad": np.asarray(summary.rms_error),
@@ -158,7 +155,7 @@ def run(args) -> int:
         "log": log_path, "figures": figures,
     }
     write_summary(os.path.join(args.out, "summary.json"), result)
-    print(f"simulated {args.duration:g} s at {args.rate:g} Hz ({args.trajectory}); "
+    print(f"simulated {args.duration:g} s at {config.rate_hz:g} Hz ({args.trajectory}); "
           f"max joint error {np.abs(err).max():.4g} rad, max |tau| "
           f"{float(jnp.max(summary.max_tau)):.3f} N m; wrote {args.out}/")
     return 0

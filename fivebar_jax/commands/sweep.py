@@ -16,6 +16,8 @@ the non-dominated ones joined).
 
 from __future__ import annotations
 
+from fivebar_jax.commands._controller import RUNTIME_DEFAULTS, add_controller_arguments
+
 import os
 
 BUILTIN_INITS = ("paper-hardware", "paper-simulation")
@@ -46,11 +48,7 @@ def add_arguments(p):
     p.add_argument("--duration", type=float, default=2.0, help="training horizon [s]")
     p.add_argument("--eval-duration", type=float, default=7.0, help="evaluation horizon [s]")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
-    p.add_argument("--no-quantize", action="store_true")
-    p.add_argument("--velocity-cutoff", type=float, default=None)
-    p.add_argument("--delay", type=int, choices=(0, 1), default=0)
-    p.add_argument("--integral-limit", type=float, default=0.05)
+    add_controller_arguments(p, RUNTIME_DEFAULTS)
     p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
 
 
@@ -147,7 +145,7 @@ def run(args) -> int:
 
     from fivebar_jax import tuning as tu
     from fivebar_jax.commands.simulate import resolve_params
-    from fivebar_jax.commands.tune import controller_config, read_gains_json
+    from fivebar_jax.commands.tune import read_gains_json, runtime_controller
     from fivebar_jax.control import Gains
     from fivebar_jax.reporting import progress, write_summary
 
@@ -162,10 +160,11 @@ def run(args) -> int:
         raise ValueError("--steps must be >= 0")
     plant_p = resolve_params(args.params, None)
     model_p = resolve_params(args.model_params, plant_p)
-    config = controller_config(args)
+    config = runtime_controller(args)
     centers = [tuple(args.centers[i:i + 2]) for i in range(0, len(args.centers), 2)]
     circle0 = {"center": centers[0], "diameter": args.diameters[0], "ramp": args.ramp}
-    train = tu.paper_circles(model_p, args.train_periods, args.duration, args.rate, **circle0)
+    train = tu.paper_circles(model_p, args.train_periods, args.duration, config.rate_hz,
+                             **circle0)
     # one problem for every tuning run (only the weights change): its kernels compile once
     base = tu.make_problem(plant_p, model_p, train, config, integrator=args.integrator)
 
@@ -189,7 +188,7 @@ def run(args) -> int:
 
     # 2. evaluation sweep: every gain set on every circle, one batched call per gain set
     circles = list(itertools.product(args.diameters, centers, args.periods))
-    refs = [tu.paper_circles(model_p, [T], args.eval_duration, args.rate, center=c,
+    refs = [tu.paper_circles(model_p, [T], args.eval_duration, config.rate_hz, center=c,
                              diameter=d, ramp=args.ramp) for d, c, T in circles]
     refs = tuple(jnp.concatenate([r[k] for r in refs]) for k in range(3))
     rows = []

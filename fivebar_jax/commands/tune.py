@@ -12,6 +12,9 @@ folder loss.png, tracking.png, error_by_period.png and summary.json.
 
 from __future__ import annotations
 
+from fivebar_jax.commands._controller import (RUNTIME_DEFAULTS, add_controller_arguments,
+                                               controller_config)
+
 import os
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
@@ -41,13 +44,7 @@ def add_arguments(p):
     p.add_argument("--diameter", type=float, default=0.100, help="circle diameter [m]")
     p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350),
                    metavar=("X", "Y"), help="circle centre [m]")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
-    p.add_argument("--no-quantize", action="store_true",
-                   help="do not quantise the angles to encoder counts")
-    p.add_argument("--velocity-cutoff", type=float, default=None,
-                   help="low-pass cut-off on the differenced velocity [Hz]")
-    p.add_argument("--delay", type=int, choices=(0, 1), default=0, help="ticks of output delay")
-    p.add_argument("--integral-limit", type=float, default=0.05, help="clamp on int e [rad s]")
+    add_controller_arguments(p, RUNTIME_DEFAULTS)
     p.add_argument("--init", help="gains JSON to start from (default: the paper's hardware "
                    "gains Kp=100, Kv=500, Ki=10)")
     for name in ("kp", "kv", "ki"):
@@ -91,12 +88,11 @@ def read_gains_json(path):
     return validate_gains(gains), d
 
 
-def controller_config(args):
+def runtime_controller(args):
+    """The runtime's default ControllerConfig with the controller options given."""
     from fivebar_jax.control import ControllerConfig
 
-    return ControllerConfig(rate_hz=args.rate, quantize=not args.no_quantize,
-                            velocity_cutoff_hz=args.velocity_cutoff, delay_ticks=args.delay,
-                            integral_limit=args.integral_limit)
+    return controller_config(args, ControllerConfig())
 
 
 def gain_bounds(args):
@@ -197,7 +193,7 @@ def run(args) -> int:
     from fivebar_jax.params import params_to_dict
     from fivebar_jax.reporting import to_jsonable, write_summary
 
-    for name in ("duration", "eval_duration", "diameter", "rate"):
+    for name in ("duration", "eval_duration", "diameter"):
         if not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0")
     if not all(T > 0 for T in args.periods):
@@ -206,7 +202,7 @@ def run(args) -> int:
         raise ValueError("--steps and --samples must be >= 0")
     plant_p = resolve_params(args.params, None)
     model_p = resolve_params(args.model_params, plant_p)
-    config = controller_config(args)
+    config = runtime_controller(args)
     bounds = gain_bounds(args)
     min_decay = st.DEFAULT_MIN_DECAY_RATE if args.min_decay_rate is None else args.min_decay_rate
     init = Gains.paper_hardware() if args.init is None else read_gains_json(args.init)[0]
@@ -218,7 +214,7 @@ def run(args) -> int:
         raise ValueError("--risk cvar needs --optimizer adam or lbfgs (Gauss-Newton minimises "
                          "a mean of squares)")
     circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
-    train = tu.paper_circles(model_p, args.periods, args.duration, args.rate, **circle_kw)
+    train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
     uncertainty = read_uncertainty(args.uncertainty) if args.samples else None
 
     gains, report = tu.tune_gains(
@@ -229,7 +225,7 @@ def run(args) -> int:
         integrator=args.integrator, substeps=args.substeps)
 
     # before / after on full circles (nominal plant)
-    evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, args.rate,
+    evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, config.rate_hz,
                                   **circle_kw)
     before = tu.evaluate_gains(plant_p, model_p, init, evaluation, config, args.integrator,
                                args.substeps)
@@ -240,7 +236,7 @@ def run(args) -> int:
 
     out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
     os.makedirs(out_dir, exist_ok=True)
-    t = np.asarray(tr.ticks(args.eval_duration, args.rate))
+    t = np.asarray(tr.ticks(args.eval_duration, config.rate_hz))
     figures = [
         plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
                   f"fivebar tune ({optimizer})"),
@@ -252,7 +248,7 @@ def run(args) -> int:
     trajectories = {"kind": "circle", "periods_s": list(args.periods),
                     "duration_s": args.duration, "ramp_s": args.ramp,
                     "diameter_m": args.diameter, "center_m": list(args.center),
-                    "rate_hz": args.rate}
+                    "rate_hz": config.rate_hz}
     evaluation_summary = {
         "duration_s": args.eval_duration, "periods_s": list(args.periods),
         "rms_error_rad": {"initial": rms(before), "tuned": rms(after)},
