@@ -29,7 +29,8 @@ if "--xla-devices" not in sys.argv and "xla_force_host_platform_device_count" no
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-# The gains `fivebar tune` found with its defaults on the virtual robot (see the report).
+# Gains `fivebar tune` found on the virtual robot (an earlier run, one encoder phase); any
+# gains JSON can be passed with --gains.
 TUNED = {"kp": [49172.6, 35745.3], "kv": [251.47, 234.29], "ki": [1.0e6, 1.0e6]}
 
 

@@ -10,8 +10,10 @@ gradient (Adam) or a Jacobian (Gauss-Newton) evaluation counts at its measured t
 to a forward evaluation (median of repeats, after compilation). CMA-ES evaluates each
 generation in one vmapped call; each candidate counts as one forward evaluation.
 
-Because the encoder quantisation makes the cost rough at small scales (a few % between gains
-that differ by 1e-6), every method's best-so-far gains are also scored on a held-out cost
+The encoder quantisation makes the cost rough at small scales (a few % between gains that
+differ by 1e-6); the cost therefore averages over ``--encoder-phases`` sub-count offsets of the
+encoder grid (default 4; roughness down about 2x). Every method's best-so-far gains are also
+scored on a held-out cost
 (periods 3 to 6 s in 0.5 s steps, 7 s each) so that "reaching the CMA-ES result" does not
 hinge on which method was luckier with the rounding: the best of 1500 CMA-ES evaluations of
 the training cost is partly the luckiest rounding, not better gains. Both comparisons are
@@ -79,13 +81,18 @@ def main():
     ap.add_argument("--adam-steps", type=int, default=60)
     ap.add_argument("--periods", type=float, nargs="+", default=[3.0, 4.0, 5.0, 6.0])
     ap.add_argument("--duration", type=float, default=3.0)
+    ap.add_argument("--encoder-phases", type=int, default=4,
+                    help="sub-count offsets of the encoder grid the cost averages over "
+                         "(``tuning.encoder_phases``; 1: one phase, the roughest cost)")
     ap.add_argument("--out", default="benchmarks/results/tuning.json")
     args = ap.parse_args()
 
     p = FiveBarParams.virtual_robot()
-    train = tu.paper_circles(p, args.periods, args.duration)
+    q, k_phases = p.actuators.encoder_resolution, args.encoder_phases
+    train = tu.encoder_phases(tu.paper_circles(p, args.periods, args.duration), q, k_phases)
     problem = tu.make_problem(p, p, train)
-    val_problem = tu.make_problem(p, p, tu.paper_circles(p, np.arange(3.0, 6.01, 0.5), 7.0))
+    val_problem = tu.make_problem(p, p, tu.encoder_phases(
+        tu.paper_circles(p, np.arange(3.0, 6.01, 0.5), 7.0), q, k_phases))
     region = tu._region(problem, None, st.DEFAULT_MIN_DECAY_RATE)
     u0 = jnp.asarray(region.gain_map.from_gains(ctl.Gains.paper_hardware()))
     k, w = region.kernels(problem), problem.weights
@@ -164,6 +171,7 @@ def main():
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "device": str(jax.devices()[0]), "jax": jax.__version__},
         "problem": {"periods_s": args.periods, "duration_s": args.duration, "rate_hz": 1000.0,
+                    "encoder_phases": k_phases,
                     "plant": "virtual_robot", "model": "virtual_robot", "quantize": True,
                     "start": "paper hardware gains", "heldout_periods_s": np.arange(
                         3.0, 6.01, 0.5).tolist(), "heldout_duration_s": 7.0},

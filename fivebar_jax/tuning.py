@@ -105,6 +105,25 @@ def paper_circles(p: FiveBarParams, periods=DEFAULT_PERIODS, duration: float = 3
     return tuple(jnp.stack([traj.reference[k] for traj in trajs]) for k in range(3))
 
 
+def encoder_phases(references, resolution, k: int):
+    """The reference batch repeated at k offsets of the encoder's count grid: copy i has
+    theta_ref + (i / k) q (q = resolution, (2,) [rad]); omega and alpha are unchanged. Returns
+    (theta, omega, alpha), each (k B, T, 2), copy-major.
+
+    Where the counts fall relative to the path is unknown on the robot below one count, and
+    with a quantised encoder it makes the cost of gains rough at the scale of a few % (one
+    rounding more or less over the run). Averaging over k phases gives the expected cost over
+    that offset and smooths the roughness by about sqrt(k)."""
+    if not (isinstance(k, int) and k >= 1):
+        raise ValueError(f"encoder phases must be an int >= 1, got {k}")
+    th, w, a = (jnp.asarray(r) for r in references)
+    if th.ndim == 2:
+        th, w, a = th[None], w[None], a[None]
+    q = jnp.asarray(resolution, th.dtype)
+    shifted = [th + (i / k) * q for i in range(k)]
+    return (jnp.concatenate(shifted), jnp.concatenate([w] * k), jnp.concatenate([a] * k))
+
+
 def make_problem(plant_params: FiveBarParams, model_params: FiveBarParams, references,
                  config: ctl.ControllerConfig | None = None, weights: LossWeights | None = None,
                  uncertainty: mc.Uncertainty | None = None, n_samples: int = 0, seed: int = 0,

@@ -284,3 +284,21 @@ def test_fivebar_sweep_cli(tmp_path):
     assert tuned[100.0]["rms_torque_Nm"] <= tuned[0.0]["rms_torque_Nm"] * (1 + 1e-9)
     for name in ("error_vs_speed.png", "pareto.png", "tuning.csv"):
         assert (out / name).stat().st_size > 0
+
+
+def test_encoder_phases_shift_theta_by_fractions_of_a_count():
+    p = FiveBarParams.virtual_robot()
+    refs = tu.paper_circles(p, [3.0, 6.0], 0.05)
+    q = np.asarray(p.actuators.encoder_resolution)
+    th, w, a = tu.encoder_phases(refs, q, 4)
+    assert th.shape == w.shape == a.shape == (8,) + refs[0].shape[1:]
+    for i in range(4):
+        np.testing.assert_allclose(np.asarray(th[2 * i:2 * i + 2] - refs[0]),
+                                   np.broadcast_to(i / 4 * q, refs[0].shape), rtol=0,
+                                   atol=1e-15)
+        np.testing.assert_array_equal(w[2 * i:2 * i + 2], refs[1])
+        np.testing.assert_array_equal(a[2 * i:2 * i + 2], refs[2])
+    one = tu.encoder_phases(refs, q, 1)
+    np.testing.assert_array_equal(one[0], refs[0])
+    with pytest.raises(ValueError, match="phases"):
+        tu.encoder_phases(refs, q, 0)

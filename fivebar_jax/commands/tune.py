@@ -36,6 +36,10 @@ def add_arguments(p):
     p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate")
     p.add_argument("--periods", type=float, nargs="+", default=list(DEFAULT_PERIODS),
                    help="circle periods of the training set [s]")
+    p.add_argument("--encoder-phases", type=int, default=4,
+                   help="average the cost over this many sub-count offsets of the encoder "
+                        "grid (smooths the cost's quantisation roughness; costs that many "
+                        "times the rollouts; default %(default)s)")
     p.add_argument("--duration", type=float, default=3.0,
                    help="horizon of each training rollout [s] (default %(default)s)")
     p.add_argument("--eval-duration", type=float, default=7.0,
@@ -215,6 +219,7 @@ def run(args) -> int:
                          "a mean of squares)")
     circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
     train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
+    train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
     uncertainty = read_uncertainty(args.uncertainty) if args.samples else None
 
     gains, report = tu.tune_gains(
