@@ -200,7 +200,8 @@ def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
     angle); any leading batch axes carry through."""
     min_sing = jnp.minimum(s.min_type1, s.min_type2)
     left = ~jnp.isfinite(min_sing)  # the loop could not close: outside the workspace
-    diverged = (~jnp.all(jnp.isfinite(sse), -1) | jnp.any(max_err > ro.DIVERGENCE_RAD, -1)) & ~left
+    diverged = ((~jnp.all(jnp.isfinite(sse), -1) | jnp.any(max_err > ro.DIVERGENCE_RAD, -1))
+                & ~left)
     near_sing = (min_sing < ro.SINGULARITY_MARGIN) & ~left & ~diverged
     return {
         "rms_error": jnp.sqrt(jnp.sum(sse, -1) / (2.0 * s.ticks)),
@@ -217,8 +218,9 @@ def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
 
 def fused_applies(setup: MonteCarloSetup) -> bool:
     """Whether ``fused_metrics`` can run the study: no encoder noise and no random delay (the
-    fused kernel has neither); the nominal geometry is then the one every plant shares."""
-    return setup.uncertainty.sensor_noise_counts == 0 and setup.uncertainty.delay_probability == 0
+    fused kernel models neither)."""
+    unc = setup.uncertainty
+    return unc.sensor_noise_counts == 0 and unc.delay_probability == 0
 
 
 def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
@@ -254,8 +256,10 @@ def _over_keys(fn):
 
 @functools.lru_cache(maxsize=None)
 def _sharded_runner(devices: tuple, batch_fn):
-    """jit(batch_fn over rollout indices) with the index batch sharded over ``devices``
-    (cached, so repeated studies of one shape compile once)."""
+    """jit(batch_fn over rollout indices) with the index batch split over ``devices``: each
+    device runs batch_fn on its own slice (``shard_map``; rollouts are independent, and the
+    Pallas kernel of the fused path is a custom call that XLA could not partition itself).
+    Cached, so repeated studies of one shape compile once."""
     mesh = Mesh(np.asarray(devices), ("batch",))
     batch = NamedSharding(mesh, PartitionSpec("batch"))
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -264,7 +268,12 @@ def _sharded_runner(devices: tuple, batch_fn):
         key = jax.random.fold_in(jax.random.PRNGKey(0), seed)
         return batch_fn(setup, jax.vmap(lambda i: jax.random.fold_in(key, i))(idx))
 
-    jitted = jax.jit(run, in_shardings=(replicated, replicated, batch), out_shardings=batch)
+    # check_vma=False: the fused body's loop carry starts from per-device constants
+    per_device = jax.shard_map(run, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(),
+                                                         PartitionSpec("batch")),
+                               out_specs=PartitionSpec("batch"), check_vma=False)
+    jitted = jax.jit(per_device, in_shardings=(replicated, replicated, batch),
+                     out_shardings=batch)
     return jitted, batch, replicated
 
 
