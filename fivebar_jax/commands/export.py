@@ -13,10 +13,10 @@ OUT_summary.json (values, stability margins kv kp / ki, provenance).
 
 from __future__ import annotations
 
+import os
+
 from fivebar_jax.commands._controller import (RUNTIME_DEFAULTS, add_controller_arguments,
                                                controller_config)
-
-import os
 
 
 def add_arguments(p):

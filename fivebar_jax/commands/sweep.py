@@ -16,9 +16,9 @@ the non-dominated ones joined).
 
 from __future__ import annotations
 
-from fivebar_jax.commands._controller import RUNTIME_DEFAULTS, add_controller_arguments
-
 import os
+
+from fivebar_jax.commands._controller import RUNTIME_DEFAULTS, add_controller_arguments
 
 BUILTIN_INITS = ("paper-hardware", "paper-simulation")
 

@@ -12,10 +12,10 @@ folder loss.png, tracking.png, error_by_period.png and summary.json.
 
 from __future__ import annotations
 
+import os
+
 from fivebar_jax.commands._controller import (RUNTIME_DEFAULTS, add_controller_arguments,
                                                controller_config)
-
-import os
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
 
