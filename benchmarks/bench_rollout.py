@@ -25,9 +25,12 @@ On the CPU the host is split into one XLA device per core (unless XLA_FLAGS alre
 count) and the JAX peers' batches are sharded over them; MJX and MuJoCo C run on one device
 (MuJoCo C uses its own thread pool, threads = cores).
 
-    python benchmarks/bench_rollout.py --out benchmarks/results/rollout_cpu.json
-    python benchmarks/bench_rollout.py --peers pallas-f32,pallas-f64,jax-f32 \
-        --out benchmarks/results/rollout_gpu.json
+    python benchmarks/bench_rollout.py --max-log2-batch 16 --budget 10 \
+        --out benchmarks/results/rollout_cpu.json
+    python benchmarks/bench_rollout.py --peers pallas-f32,pallas-f64 --min-log2-batch-pallas 16 \
+        --out benchmarks/results/rollout_h100.json            # on the GPU machine
+    python benchmarks/bench_rollout.py --peers mjx --batches 16384 --budget 60 \
+        --out benchmarks/results/rollout_h100_mjx.json        # on the GPU machine
 
 Compilation is timed apart from the runs (``compile_s`` per batch size, ``compile_seconds``
 per peer): the time budget counts only the timed runs, since XLA's GPU compile of the scan
@@ -279,8 +282,9 @@ def main(argv=None):
                     help="robots per Pallas program (a power of two)")
     ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per peer and batch")
-    ap.add_argument("--grad-batch", type=int, default=4096,
-                    help="batch of the gradient through the fused body")
+    ap.add_argument("--grad-batch", type=int, default=1024,
+                    help="batch of the gradient through the fused body (without remat its "
+                         "residuals take ~2.5 GiB per 1024 rollouts of 5 s)")
     ap.add_argument("--grad-batch-rollout", type=int, default=256,
                     help="batch of the gradient through rollout (slower)")
     ap.add_argument("--grad-ticks", type=int, default=5000, help="5 s at 1 kHz")
