@@ -92,8 +92,8 @@ class Uncertainty:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
-def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
-    """One plant drawn around ``nominal``; pure in ``key`` (vmap over keys for a batch)."""
+def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
+    """The leaves one plant draws: ({link field: value}, {actuator field: value})."""
     keys = jax.random.split(key, 7)
 
     def scale(k, x, r):
@@ -103,15 +103,35 @@ def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty) -> FiveBa
     a = nominal.actuators
     lo, hi = unc.payload_mass
     payload = jax.random.uniform(keys[6], (), nominal.dtype, lo, hi)
-    return nominal.replace(
-        mass=scale(keys[0], nominal.mass, unc.mass),
-        inertia=scale(keys[1], nominal.inertia, unc.inertia),
-        com_distance=scale(keys[2], nominal.com_distance, unc.com_distance),
-        payload_mass=jnp.asarray(nominal.payload_mass) + payload,
-        actuators=a.replace(armature=scale(keys[3], a.armature, unc.armature),
-                            viscous=scale(keys[4], a.viscous, unc.viscous),
-                            coulomb=scale(keys[5], a.coulomb, unc.coulomb)),
-    )
+    links = {"mass": scale(keys[0], nominal.mass, unc.mass),
+             "inertia": scale(keys[1], nominal.inertia, unc.inertia),
+             "com_distance": scale(keys[2], nominal.com_distance, unc.com_distance),
+             "payload_mass": jnp.asarray(nominal.payload_mass) + payload}
+    actuators = {"armature": scale(keys[3], a.armature, unc.armature),
+                 "viscous": scale(keys[4], a.viscous, unc.viscous),
+                 "coulomb": scale(keys[5], a.coulomb, unc.coulomb)}
+    return links, actuators
+
+
+def _with_leaves(nominal: FiveBarParams, leaves) -> FiveBarParams:
+    links, actuators = leaves
+    return nominal.replace(**links, actuators=nominal.actuators.replace(**actuators))
+
+
+def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
+    """One plant drawn around ``nominal``; pure in ``key`` (vmap over keys for a batch)."""
+    return _with_leaves(nominal, _sampled_leaves(key, nominal, unc))
+
+
+def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
+    """``sample_plant_params`` for each of the keys (B,): the sampled leaves get a leading (B,)
+    axis, the others (geometry, gravity, ...) stay shared."""
+    return _with_leaves(nominal, jax.vmap(lambda k: _sampled_leaves(k, nominal, unc))(keys))
+
+
+def _study_keys(key):
+    """(params, delay, noise) keys of one rollout of a study."""
+    return jax.random.split(key, 3)
 
 
 @_pytree_dataclass
@@ -165,7 +185,7 @@ class MonteCarloSetup:
 
 def sampled_plant(setup: MonteCarloSetup, key):
     """The i-th study's plant (an ``UncertainPlant``) from its key."""
-    k_par, k_delay, k_noise = jax.random.split(key, 3)
+    k_par, k_delay, k_noise = _study_keys(key)
     unc = setup.uncertainty
     params = sample_plant_params(k_par, setup.nominal, unc)
     delayed = jax.random.bernoulli(k_delay, unc.delay_probability)
@@ -229,23 +249,11 @@ def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
     where ``fused_applies``."""
     from fivebar_jax.fused import fused_summary_rollout
 
-    plants = sample_plant_batch(jax.vmap(lambda k: jax.random.split(k, 3)[0])(keys),
-                                setup.nominal, setup.uncertainty)
+    plants = sample_plant_batch(jax.vmap(lambda k: _study_keys(k)[0])(keys), setup.nominal,
+                                setup.uncertainty)
     s = fused_summary_rollout(plants, setup.model, setup.gains, setup.reference, setup.config,
                               integrator=setup.integrator, substeps=setup.substeps)
     return _metrics(setup, s, s.sse, s.max_error)
-
-
-def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
-    """``sample_plant_params`` for each of the keys (B,): the sampled leaves get a leading (B,)
-    axis, the others (geometry, gravity, ...) stay shared."""
-    b = jax.vmap(lambda k: sample_plant_params(k, nominal, unc))(keys)
-    a = b.actuators
-    return nominal.replace(
-        mass=b.mass, inertia=b.inertia, com_distance=b.com_distance,
-        payload_mass=b.payload_mass,
-        actuators=nominal.actuators.replace(armature=a.armature, viscous=a.viscous,
-                                            coulomb=a.coulomb))
 
 
 @functools.lru_cache(maxsize=None)
