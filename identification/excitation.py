@@ -98,11 +98,12 @@ def design_excitation(params: FiveBarParams, n_harmonics: int = 5,
         return jnp.log(sv[0] / sv[-1]), s1, s2, gap, jnp.abs(tau) / lim
 
     def loss(z):
-        log_cond, s1, s2, gap, frac = parts(z)
+        measures = parts(z)
+        log_cond, s1, s2, gap, frac = measures
         relu2 = lambda x: jnp.sum(jax.nn.relu(x) ** 2)  # noqa: E731
         pen = (relu2(margin - s1) + relu2(margin - s2) + relu2(0.05 - gap)
                + relu2(frac - torque_fraction))
-        return log_cond + 1e3 * pen
+        return log_cond + 1e3 * pen, measures
 
     z = {"theta0": jnp.asarray(theta0), "a": jnp.asarray(a), "b": jnp.asarray(b)}
     opt = optax.adam(learning_rate)
@@ -110,9 +111,11 @@ def design_excitation(params: FiveBarParams, n_harmonics: int = 5,
 
     @jax.jit
     def step(z, state):
-        value, grad = jax.value_and_grad(loss)(z)
+        """One Adam step from z; also the loss and the measures at z (for the feasibility
+        check of z itself)."""
+        (value, measures), grad = jax.value_and_grad(loss, has_aux=True)(z)
         updates, state = opt.update(grad, state, z)
-        return optax.apply_updates(z, updates), state, value
+        return optax.apply_updates(z, updates), state, value, measures
 
     parts = jax.jit(parts)
     cond0 = float(jnp.exp(parts(z)[0]))
@@ -120,10 +123,10 @@ def design_excitation(params: FiveBarParams, n_harmonics: int = 5,
     it = range(iterations) if progress is None else progress(range(iterations),
                                                                desc="excitation")
     for _ in it:
-        z_new, state, value = step(z, state)
+        z_new, state, value, measures = step(z, state)
         value = float(value)
         history.append(value)
-        log_cond, s1, s2, gap, frac = (np.asarray(x) for x in parts(z))
+        log_cond, s1, s2, gap, frac = (np.asarray(x) for x in measures)
         feasible = (s1.min() >= margin and s2.min() >= margin and gap.min() >= 0.05
                     and frac.max() <= torque_fraction)
         if feasible and float(log_cond) < best_value:

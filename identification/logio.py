@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -327,16 +326,3 @@ def read_logs(paths, params: FiveBarParams, strict: bool = False,
         more = f" ({len(errors) - 1} more bad log(s))" if len(errors) > 1 else ""
         raise LogError(errors[0] + more)
     return logs
-
-
-def log_columns(log: Log) -> dict:
-    """The Log as write_log columns (for re-writing a resampled log)."""
-    cols: dict[str, Any] = {"t": log.t}
-    for name, arr in (("theta", log.theta), ("tau", log.tau), ("omega", log.omega),
-                      ("theta_ref", log.theta_ref), ("omega_ref", log.omega_ref),
-                      ("alpha_ref", log.alpha_ref)):
-        if arr is not None:
-            base, _, suf = name.partition("_")
-            cols[f"{base}2" + (f"_{suf}" if suf else "")] = arr[:, 0]
-            cols[f"{base}5" + (f"_{suf}" if suf else "")] = arr[:, 1]
-    return cols

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.linalg
 
 from fivebar_jax import kinematics as kin
+from fivebar_jax.actuators import friction_torque
 from fivebar_jax.dynamics import inverse_dynamics
 from fivebar_jax.params import FiveBarParams
 
@@ -122,8 +123,8 @@ def stribeck_torque(template: FiveBarParams, w):
     """The part of the friction not in pi (the Stribeck bump), (..., 2): subtract it from
     the measured torque before least squares. Zero when stribeck_static = 0."""
     a = template.actuators
-    return (a.stribeck_static * jnp.exp(-((w / a.stribeck_velocity) ** 2))
-            * jnp.tanh(w / a.coulomb_smoothing))
+    return friction_torque(a.replace(viscous=jnp.zeros_like(a.viscous),
+                                      coulomb=jnp.zeros_like(a.coulomb)), w)
 
 
 @jax.jit
