@@ -21,10 +21,10 @@ import platform
 import sys
 import time
 
-if "--xla-devices" not in sys.argv and "xla_force_host_platform_device_count" not in \
-        os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={os.cpu_count()}")
+from fivebar_jax.cli import one_cpu_device_per_core
+
+if "--xla-devices" not in sys.argv:
+    one_cpu_device_per_core()  # before JAX starts its CPU backend
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -21,7 +21,7 @@ import subprocess
 import numpy as np
 
 from fivebar_jax.atomic import write_text_atomic
-from fivebar_jax.export.gainfile import GainFileError
+from fivebar_jax.export.gainfile import ERROR_CODES, GainFileError
 
 EVAL_COLUMNS = ("theta2", "theta5", "omega2", "omega5", "theta2_ref", "theta5_ref",
                 "omega2_ref", "omega5_ref", "alpha2_ref", "alpha5_ref", "int_e2", "int_e5")
@@ -112,12 +112,8 @@ def _pipe(rt, command, gain_file, columns, rows, timeout) -> tuple[list[str], np
 def _runtime_error(proc, command):
     msg = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
     msg = msg.removeprefix("fivebar-rt: error: ")
-    for code in ("FB_ERR_" + c for c in ("IO", "TOO_LARGE", "ENCODING", "SYNTAX", "SCHEMA",
-                                         "UNKNOWN_SECTION", "UNKNOWN_KEY", "DUPLICATE_KEY",
-                                         "MISSING_KEY", "TYPE", "CHECKSUM", "NONFINITE",
-                                         "NONPOSITIVE_GAIN", "UNSTABLE_GAINS",
-                                         "LIMIT_EXCEEDS_ACTUATOR", "INVALID_VALUE")):
-        if msg.endswith(f"[{code}]"):
+    for code in ERROR_CODES:
+        if code != "FB_OK" and msg.endswith(f"[{code}]"):
             return GainFileError(code, msg[: -len(code) - 3])
     return RuntimeBuildError(f"fivebar-rt {command}: {msg}")
 

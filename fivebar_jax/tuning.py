@@ -679,9 +679,9 @@ def tune_gains_cmaes(problem: TuningProblem, init: ctl.Gains | None = None,
 def _evaluate(plant, model, gains, references, config):
     def one(ref):
         trace, s = ro.rollout(plant, model, gains, ref, config, record=True)
-        return {"rms_error": jnp.sqrt(s.sse / s.ticks), "max_error": s.max_error,
+        return {"rms_error": s.rms_error, "max_error": s.max_error,
                 "max_tau": s.max_tau, "max_tau_cmd": jnp.max(jnp.abs(trace.tau_cmd), 0),
-                "rms_tau": jnp.sqrt(s.sum_tau2 / s.ticks),
+                "rms_tau": s.rms_tau,
                 "saturated_ticks": s.saturated_ticks, "failed": s.failed,
                 "error": ref[0] - trace.theta}
 

@@ -30,15 +30,10 @@ def run(args) -> int:
     jax.config.update("jax_enable_x64", True)  # params at full precision in the file
 
     from fivebar_jax.atomic import write_text_atomic
-    from fivebar_jax.params import FiveBarParams, load_params
+    from fivebar_jax.commands.simulate import resolve_params
     from fivebar_jax.plants.mjcf import SimSettings, mjcf_xml
 
-    if args.params == "paper":
-        params = FiveBarParams.paper()
-    elif args.params == "virtual":
-        params = FiveBarParams.virtual_robot()
-    else:
-        params = load_params(args.params)
+    params = resolve_params(args.params, None)
     changes = {k: v for k, v in (("timestep", args.timestep), ("integrator", args.integrator),
                                  ("solref", args.solref), ("solimp", args.solimp))
                if v is not None}
