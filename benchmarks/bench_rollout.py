@@ -18,8 +18,9 @@ Peers, measured in the same run on the same machine:
   * pallas-f32 / pallas-f64 (GPU backend only): ``fivebar_jax.fused.fused_summary_rollout``,
     the whole horizon of a block of robots in one Pallas (Triton) kernel, plus a check of its
     summaries against the CPU ``rollout`` of the same robots;
-plus the reverse-mode gradient d loss / d gains through the fused XLA body and through
-``rollout``, with and without ``jax.checkpoint`` on each tick, against the same path's forward.
+plus the reverse-mode gradient d loss / d gains through the fused rollout (its own reverse
+pass: Pallas on a GPU, XLA elsewhere) and through autodiff of ``rollout`` with and without
+``jax.checkpoint`` on each tick, each against the same path's forward.
 
 On the CPU the host is split into one XLA device per core (unless XLA_FLAGS already sets a
 count) and the JAX peers' batches are sharded over them; MJX and MuJoCo C run on one device
@@ -148,16 +149,18 @@ def pallas_check(dtype, ticks, batch=16, **kernel):
 
 
 def grad_fn(dtype, path, remat=True):
-    """Reverse-mode d(sum of the batch's sse)/d gains through ``path`` ("fused": the XLA body;
-    "rollout"); remat: ``jax.checkpoint`` on each tick. f(gains, offsets, ref) -> Gains."""
+    """Reverse-mode d(sum of the batch's sse)/d gains, f(gains, offsets, ref) -> Gains, through
+    ``path``: "fused", ``fused_summary_rollout`` with its default implementation (Pallas on a
+    GPU, XLA elsewhere) and its reverse pass (stored carries, ticks recomputed backwards);
+    "rollout", autodiff of ``rollout`` with (remat) or without ``jax.checkpoint`` on each
+    tick."""
     p = _cast(PARAMS, dtype)
     plant = AnalyticPlant(p, "euler", 1)
 
     def loss(g, offs, ref):
         if path == "fused":
             s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
-                                      singularity_check=False, implementation="xla",
-                                      remat=remat)
+                                      singularity_check=False)
             return jnp.sum(s.sse)
 
         def one(off):
@@ -166,7 +169,7 @@ def grad_fn(dtype, path, remat=True):
             return s.sse.sum()
         return jnp.sum(jax.vmap(one)(offs))
 
-    return jax.jit(jax.grad(loss))
+    return loss, jax.jit(jax.grad(loss))
 
 
 def numpy_rollout(offs, ref):
@@ -283,11 +286,14 @@ def main(argv=None):
     ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per peer and batch")
     ap.add_argument("--grad-batch", type=int, default=1024,
-                    help="batch of the gradient through the fused body (without remat its "
-                         "residuals take ~2.5 GiB per 1024 rollouts of 5 s)")
+                    help="batch of the gradient through the fused rollout (its stored carries "
+                         "take 20 values per robot and tick: 410 MB per 1024 rollouts of 5 s "
+                         "in float32)")
     ap.add_argument("--grad-batch-rollout", type=int, default=256,
                     help="batch of the gradient through rollout (slower)")
     ap.add_argument("--grad-ticks", type=int, default=5000, help="5 s at 1 kHz")
+    ap.add_argument("--grad-paths", default="fused,rollout",
+                    help="gradient paths (on a GPU, rollout's compile takes minutes)")
     ap.add_argument("--peers", default="fused-f32,fused-f64,fused-f32-rk4x4,jax-f32,jax-f64,"
                     "jax-f32-rk4x4,mjx,mujoco-c,numpy,grad")
     args = ap.parse_args(argv)
@@ -373,9 +379,10 @@ def main(argv=None):
         result["peers"]["numpy"] = rows
     if "grad" in peers:
         print("gradient:", flush=True)
-        result["gradient"] = {
-            path: gradient_cost(f32, path, batch=b, ticks=args.grad_ticks)
-            for path, b in (("fused", args.grad_batch), ("rollout", args.grad_batch_rollout))}
+        batch = {"fused": args.grad_batch, "rollout": args.grad_batch_rollout}
+        result["gradient"] = {path: gradient_cost(f32, path, batch=batch[path],
+                                                  ticks=args.grad_ticks)
+                              for path in args.grad_paths.split(",")}
     _write(args.out, result)
     plot(result, os.path.splitext(args.out)[0] + ".png")
     print(f"wrote {args.out}")
@@ -387,25 +394,54 @@ def _write(path, result):
         json.dump(result, f, indent=2)
 
 
+def pallas_grad_check(ticks, batch=8):
+    """Relative difference of d(sum sse)/d gains through the fused kernel's reverse pass on the
+    GPU against autodiff of ``rollout`` on the CPU backend, float64, for the same robots."""
+    f64 = jnp.float64
+    offs, ref = _offsets(batch, f64, shard=False), reference(ticks, f64)
+    g64 = _cast(GAINS, f64)
+    got = grad_fn(f64, "fused")[1](g64, offs, ref)
+    cpu = jax.devices("cpu")[0]
+    want = grad_fn(f64, "rollout")[1](*jax.device_put((g64, offs, ref), cpu))
+    rel = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / np.abs(np.asarray(b))))
+              for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)))
+    print(f"  check against autodiff of rollout on the CPU (float64): max relative gradient "
+          f"difference {rel:.2e}", flush=True)
+    return {"batch": batch, "ticks": ticks, "max_rel_grad_diff": rel}
+
+
 def gradient_cost(dtype, path, batch, ticks):
     """Reverse-mode gradient of a 5 s rollout vs the forward rollout of the same path, batch
-    and horizon; with the compiled program's temporary memory."""
+    and horizon, with the compiled program's temporary memory; for "fused" also its two halves
+    (the forward pass that stores the carries, the reverse pass)."""
     ref = reference(ticks, dtype)
     offs = _offsets(batch, dtype)
-    fwd = fused_xla_fn(dtype) if path == "fused" else jax_rollout_fn(dtype)
+    if path == "fused":
+        fwd = pallas_rollout_fn(dtype) if jax.default_backend() == "gpu" else fused_xla_fn(dtype)
+    else:
+        fwd = jax_rollout_fn(dtype)
     g32 = _cast(GAINS, dtype)
     out = {"batch": batch, "ticks": ticks, "devices": len(jax.devices())}
     t_fwd, _ = _time(fwd, offs, ref)
     out["forward_s"] = t_fwd
     out["forward_steps_per_s"] = batch * ticks / t_fwd
-    for remat in (True, False):
-        gf = grad_fn(dtype, path, remat)
+    for key, remat in (("stored_carries", None),) if path == "fused" else (
+            ("remat", True), ("no_remat", False)):
+        loss, gf = grad_fn(dtype, path, remat)
         mem = gf.lower(g32, offs, ref).compile().memory_analysis()
         t_grad, _ = _time(gf, g32, offs, ref, repeats=2)
-        key = "remat" if remat else "no_remat"
         temp = getattr(mem, "temp_size_in_bytes", None)
-        out[key] = {"seconds": t_grad, "ratio_to_forward": t_grad / t_fwd,
-                    "steps_per_s": batch * ticks / t_grad, "temp_bytes": temp}
+        row = {"seconds": t_grad, "ratio_to_forward": t_grad / t_fwd,
+               "steps_per_s": batch * ticks / t_grad, "temp_bytes": temp}
+        if path == "fused":
+            save = jax.jit(lambda g, offs, ref: jax.vjp(lambda g: loss(g, offs, ref), g)[1])
+            row["forward_with_stores_s"], vjp = _time(save, g32, offs, ref, repeats=2)
+            reverse = jax.jit(lambda vjp: vjp(jnp.ones((), dtype)))
+            row["reverse_pass_s"], _ = _time(reverse, vjp, repeats=2)
+            del vjp
+        if path == "fused" and jax.default_backend() == "gpu":
+            row["check"] = pallas_grad_check(min(ticks, 1000))
+        out[key] = row
         print(f"  gradient {path} ({key}), batch {batch}: {t_grad / t_fwd:.2f} x forward "
               f"({batch * ticks / t_grad:.3g} steps/s), temp memory "
               f"{(temp or 0) / 2**20:.1f} MiB", flush=True)

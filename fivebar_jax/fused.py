@@ -15,6 +15,11 @@ evaluated on per-joint components, the controller's steps 2-4 are
 ``plants.analytic``'s. Only the rounding of the encoder is written here (Triton has no
 round-to-nearest-even; ``round_half_even`` is bit-identical to ``jnp.round``).
 
+Reverse mode has its own rule (``_summary_rows``): the forward kernel also stores each tick's
+carry, and a second kernel of the same form runs the ticks backwards, recomputing each tick from
+its stored carry and differentiating it with ``jax.vjp`` on the (BLOCK,) rows, so the gradient
+runs as fused as the rollout (Pallas on the GPU too) and needs no reductions inside the loop.
+
 Inside the kernel every per-robot quantity is a (BLOCK,) array and every quantity shared by the
 batch a scalar, so the kernel uses only element-wise primitives, scalar and contiguous row
 loads, row stores and one loop (``TRITON_PRIMITIVES`` lists them; the tests check that the
@@ -41,13 +46,13 @@ from fivebar_jax.params import ActuatorParams, FiveBarParams
 from fivebar_jax.plants.analytic import INTEGRATORS, _euler_step, _rk4_step
 from fivebar_jax.rollout import DIVERGENCE_RAD, SINGULARITY_MARGIN, Summary
 
-# Every primitive the kernel's jaxpr contains (checked by the tests against the Triton lowering
-# rules of the installed JAX).
+# Every primitive the kernels' jaxprs contain, the reverse pass's included (checked by the tests
+# against the Triton lowering rules of the installed JAX).
 TRITON_PRIMITIVES = (
     "get", "swap", "scan", "jit", "add", "sub", "mul", "div", "neg", "integer_pow", "max",
     "min", "abs", "sqrt", "sin", "cos", "exp", "tanh", "floor", "eq", "ne", "gt", "lt", "ge",
     "le", "and", "or", "not", "select_n", "is_finite", "convert_element_type", "broadcast_in_dim",
-    "stop_gradient",
+    "stop_gradient", "add_any",
 )
 
 # Rows of the kernel's output, one (B,) array each.
@@ -184,35 +189,57 @@ def _unit_vectors(th: _Joints):
 
 
 # ---------------------------------------------------------------------------------------------
-# The kernel.
+# The closed loop on per-joint components.
 
 IMPLEMENTATIONS = ("xla", "pallas", "pallas-interpret")
 
-
-class _RowSink:
-    """Stands in for the output ref when the kernel body runs as plain XLA: collects the
-    (B,) rows that the kernel stores with ``out_ref[k, :] = row``."""
-
-    def __init__(self, n_rows):
-        self.rows = [None] * n_rows
-
-    def __setitem__(self, index, row):
-        self.rows[index[0]] = row
+# Carry rows the reverse pass reads back after the plant and controller state: the running
+# maxima and minima (their cotangents depend on their values). The summary's sums and counts
+# feed nothing back into the loop; the reverse pass needs only their cotangents.
+_STORED_SUMMARY_ROWS = ("max_error2", "max_error5", "max_tau2", "max_tau5", "min_type1",
+                        "min_type2")
 
 
-def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
-            singularity_check, block, ticks, dtype, remat=False):
-    refs = list(refs)
-    shared_ref = refs.pop(0) if has_shared else None
-    rows_ref = refs.pop(0) if has_rows else None
-    ref_ref, out_ref = refs
+@dataclasses.dataclass(frozen=True)
+class _Statics:
+    """What a kernel fixes at trace time: the input slots and the loop's configuration."""
 
+    slots: Any
+    config: ctl.ControllerConfig
+    integrator: str
+    substeps: int
+    singularity_check: bool
+    block: int  # robots per program (the whole batch for "xla")
+    ticks: int
+    dtype: Any
+
+    def lanes(self, x):
+        return jnp.broadcast_to(jnp.asarray(x, self.dtype), (self.block,))
+
+
+def _values(s: _Statics, shared_ref, rows_ref):
+    """The slots' values: constants, scalars loaded from shared_ref, (BLOCK,) rows from
+    rows_ref, in the slots' tree."""
     def load(slot: _Slot):
         if slot.kind == "const":
-            return np.dtype(dtype).type(slot.value)
+            return np.dtype(s.dtype).type(slot.value)
         return shared_ref[slot.index] if slot.kind == "shared" else rows_ref[slot.index, :]
 
-    values = jax.tree_util.tree_map(load, slots)
+    return jax.tree_util.tree_map(load, s.slots)
+
+
+def _reference_at(ref_ref, t):
+    """(theta_ref, omega_ref, alpha_ref) of tick t, as _Joints of scalars."""
+    return (_Joints(ref_ref[t, 0], ref_ref[t, 1]), _Joints(ref_ref[t, 2], ref_ref[t, 3]),
+            _Joints(ref_ref[t, 4], ref_ref[t, 5]))
+
+
+def _closed_loop(values, s: _Statics):
+    """(carry0, tick) of the closed loop whose params, gains and initial state are ``values``:
+    tick(reference_t, carry) -> carry (a pure function; reference_t from ``_reference_at``).
+    A carry is ((theta, omega), ControllerState, summary accumulators), every leaf a (BLOCK,)
+    array (per-joint pairs as _Joints)."""
+    dtype, config = s.dtype, s.config
     plant, model = values["plant"], values["model"]
     plant_k, model_k = _kernel_params(plant), _kernel_params(model)
     plant_act = [_joint(plant.actuators, j) for j in (0, 1)]
@@ -221,9 +248,6 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
     gains = [ctl.Gains(kp=g.kp[j], kv=g.kv[j], ki=g.ki[j]) for j in (0, 1)]
     resolution, limit = values["resolution"], model.actuators.torque_limit
     plant_lengths = tuple(plant.lengths)
-
-    def lanes(x):
-        return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
 
     def accel(th: _Joints, w: _Joints, tau: _Joints) -> _Joints:
         """forward_dynamics of the plant, per component."""
@@ -248,14 +272,12 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
         return _Joints(encoder_reading(th.j2, resolution[0]),
                        encoder_reading(th.j5, resolution[1]))
 
-    sub = _rk4_step if integrator == "rk4" else _euler_step
-    h = config.dt / substeps
+    sub = _rk4_step if s.integrator == "rk4" else _euler_step
+    h = config.dt / s.substeps
 
-    def tick(t, carry):
+    def tick(reference_t, carry):
         (th, w), cs, acc = carry
-        th_ref = _Joints(ref_ref[t, 0], ref_ref[t, 1])
-        w_ref = _Joints(ref_ref[t, 2], ref_ref[t, 3])
-        a_ref = _Joints(ref_ref[t, 4], ref_ref[t, 5])
+        th_ref, w_ref, a_ref = reference_t
         th_m = measure(th)
         omega, int_e, alpha = [], [], []
         for j in (0, 1):
@@ -278,7 +300,7 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
         # rollout._update_summary, per component
         err = _Joints(th_ref.j2 - th.j2, th_ref.j5 - th.j5)
         min1, min2 = acc["min_type1"], acc["min_type2"]
-        if singularity_check:
+        if s.singularity_check:
             e2, e5 = _unit_vectors(th)
             e3, e4 = cf.directions(plant_lengths, plant.assembly_mode, e2, e5)
             type1, type2 = cf.singularity(e2, e3, e4, e5)
@@ -297,30 +319,256 @@ def _kernel(*refs, slots, has_shared, has_rows, config, integrator, substeps,
                                     + (tau_cmd[j] != tau_sat[j]).astype(dtype))
         # the plant over the tick (AnalyticPlant.step)
         state = (th, w)
-        for _ in range(substeps):
+        for _ in range(s.substeps):
             state = sub(accel, state, tau_app, h)
         return state, cs, new
 
-    th0 = _Joints(*(lanes(x) for x in values["theta0"]))
-    w0 = _Joints(*(lanes(x) for x in values["omega0"]))
+    th0 = _Joints(*(s.lanes(x) for x in values["theta0"]))
+    w0 = _Joints(*(s.lanes(x) for x in values["omega0"]))
     th_m0 = measure(th0)
-    zero = _Joints(lanes(0.0), lanes(0.0))
+    zero = _Joints(s.lanes(0.0), s.lanes(0.0))
     cs0 = ctl.ControllerState(theta_prev=th_m0, omega=zero, int_e=zero, tau_cmd_prev=zero,
                               tau_sat_prev=zero)
-    acc0 = {name: lanes(1.0 if name.startswith("min_type") else 0.0) for name in _SUMMARY_ROWS}
+    acc0 = {name: s.lanes(1.0 if name.startswith("min_type") else 0.0)
+            for name in _SUMMARY_ROWS}
+    return ((th0, w0), cs0, acc0), tick
 
-    # lax.fori_loop with an int32 counter, written out: fori_loop's counter is int64 under
-    # jax_enable_x64, and 64-bit index arithmetic is slow on GPUs.
-    def counted(carry, _):
-        t, state = carry
-        return (t + 1, tick(t, state)), None
 
-    if remat:
-        counted = jax.checkpoint(counted)
-    (_, (_, _, acc)), _ = jax.lax.scan(counted, (np.int32(0), ((th0, w0), cs0, acc0)), None,
-                                       length=ticks)
+# (theta, omega), the controller state and the stored summary rows: 20 values per robot
+_N_STORED = 4 + 2 * len(dataclasses.fields(ctl.ControllerState)) + len(_STORED_SUMMARY_ROWS)
+
+
+def _stored_rows(carry):
+    """The _N_STORED carry rows the reverse pass needs (``_STORED_SUMMARY_ROWS`` after the
+    state)."""
+    state, cs, acc = carry
+    return jax.tree_util.tree_leaves((state, cs)) + [acc[k] for k in _STORED_SUMMARY_ROWS]
+
+
+def _restored(rows, template):
+    """The carry from ``_stored_rows``; the summary's sums and counts come from template
+    (their values do not enter any derivative)."""
+    state, cs, acc = template
+    treedef = jax.tree_util.tree_structure((state, cs))
+    n = treedef.num_leaves
+    state, cs = jax.tree_util.tree_unflatten(treedef, rows[:n])
+    return state, cs, {**acc, **dict(zip(_STORED_SUMMARY_ROWS, rows[n:]))}
+
+
+# lax.fori_loop with an int32 counter, written out as a scan: fori_loop's counter is int64
+# under jax_enable_x64, and 64-bit index arithmetic is slow on GPUs.
+def _loop(body, carry, length, collect=None):
+    """body(t, carry) -> carry for t = 0 .. length - 1; returns the last carry and, with
+    collect, collect(carry) of every tick's incoming carry stacked on a leading (length,) axis."""
+    def counted(c, _):
+        t, inner = c
+        return (t + 1, body(t, inner)), None if collect is None else collect(inner)
+
+    (_, carry), ys = jax.lax.scan(counted, (np.int32(0), carry), None, length=length)
+    return carry, ys
+
+
+def _split_refs(refs, has_shared, has_rows):
+    refs = list(refs)
+    shared_ref = refs.pop(0) if has_shared else None
+    rows_ref = refs.pop(0) if has_rows else None
+    return shared_ref, rows_ref, refs
+
+
+def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
+    """Summary rows (len(_SUMMARY_ROWS), BLOCK); with save, also every tick's incoming
+    ``_stored_rows`` (T, K, BLOCK) for the reverse pass (stored tick by tick into a Pallas
+    ref; as the loop's stacked outputs when the body runs as XLA)."""
+    shared_ref, rows_ref, (ref_ref, out_ref, *rest) = _split_refs(refs, has_shared, has_rows)
+    carries_ref = rest[0] if save else None
+    in_loop = save and not isinstance(carries_ref, _Sink)
+    carry0, tick = _closed_loop(_values(s, shared_ref, rows_ref), s)
+
+    def body(t, carry):
+        if in_loop:
+            for k, row in enumerate(_stored_rows(carry)):
+                carries_ref[t, k, :] = row
+        return tick(_reference_at(ref_ref, t), carry)
+
+    # one (K, B) block per tick: XLA then writes a single slice per tick, not K of them
+    collect = (lambda c: jnp.stack(_stored_rows(c))) if save and not in_loop else None
+    (_, _, acc), ys = _loop(body, carry0, s.ticks, collect)
+    if ys is not None:
+        carries_ref[...] = ys
     for k, name in enumerate(_SUMMARY_ROWS):
         out_ref[k, :] = acc[name]
+
+
+def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed):
+    """Reverse pass: from the stored carries (T, K, BLOCK) and the summary rows' cotangents
+    (len(_SUMMARY_ROWS), BLOCK), the cotangent of each ``perturbed`` input, (kind, index) of a
+    shared or row slot, per robot: (len(perturbed), BLOCK). Each tick is recomputed from its
+    stored carry and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
+    scalars are differentiated as rows, so no reductions run inside the loop)."""
+    shared_ref, rows_ref, (ref_ref, carries_ref, ct_ref, grad_ref) = _split_refs(
+        refs, has_shared, has_rows)
+    base = _values(s, shared_ref, rows_ref)
+    slot_leaves, slot_def = jax.tree_util.tree_flatten(s.slots)
+    base_leaves = slot_def.flatten_up_to(base)
+    primals = [s.lanes(shared_ref[i]) if kind == "shared" else rows_ref[i, :]
+               for kind, i in perturbed]
+
+    def closed_loop(pv):
+        chosen = dict(zip(perturbed, pv))
+        leaves = [chosen.get((slot.kind, slot.index), x)
+                  for slot, x in zip(slot_leaves, base_leaves)]
+        return _closed_loop(jax.tree_util.tree_unflatten(slot_def, leaves), s)
+
+    carry0, _ = closed_loop(primals)
+    state0, cs0, _ = carry0
+    zeros = functools.partial(jax.tree_util.tree_map, jnp.zeros_like)
+    ct_final = (zeros(state0), zeros(cs0),
+                {name: ct_ref[k, :] for k, name in enumerate(_SUMMARY_ROWS)})
+
+    def body(i, carry):
+        ct, grad = carry
+        t = np.int32(s.ticks - 1) - i
+        stored = _restored([carries_ref[t, k, :] for k in range(_N_STORED)], carry0)
+        reference_t = _reference_at(ref_ref, t)
+        _, vjp = jax.vjp(lambda c, pv: closed_loop(pv)[1](reference_t, c), stored, primals)
+        ct, d = vjp(ct)
+        return ct, [a + b for a, b in zip(grad, d)]
+
+    (ct0, grad), _ = _loop(body, (ct_final, [jnp.zeros_like(p) for p in primals]), s.ticks)
+    _, vjp0 = jax.vjp(lambda pv: closed_loop(pv)[0], primals)
+    (d,) = vjp0(ct0)
+    for k, (a, b) in enumerate(zip(grad, d)):
+        grad_ref[k, :] = a + b
+
+
+class _Sink:
+    """Stands in for an output ref when a kernel body runs as plain XLA: ``sink[k, :] = row``
+    sets row k, ``sink[...] = array`` the whole output."""
+
+    def __init__(self):
+        self.rows, self.whole = {}, None
+
+    def __setitem__(self, index, value):
+        if index is Ellipsis:
+            self.whole = value
+        else:
+            self.rows[index[0]] = value
+
+    def array(self):
+        if self.whole is not None:
+            return self.whole
+        return jnp.stack([self.rows[k] for k in range(len(self.rows))])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Program:
+    """How the kernels run (``implementation``) on n robots padded to n_pad (whole blocks)."""
+
+    s: _Statics
+    implementation: str
+    n: int
+    n_pad: int
+    n_shared: int
+    n_rows: int
+    num_warps: int
+
+    def _inputs(self, shared, rows, ref6):
+        inputs, specs = [], []
+        if self.n_shared:
+            inputs.append(jnp.stack(shared))
+            specs.append(pl.BlockSpec((self.n_shared,), lambda i: (0,)))
+        if self.n_rows:
+            inputs.append(jnp.pad(jnp.stack(rows), ((0, 0), (0, self.n_pad - self.n)),
+                                  mode="edge"))
+            specs.append(self._spec((self.n_rows,)))
+        inputs.append(ref6)
+        specs.append(pl.BlockSpec((self.s.ticks, 6), lambda i: (0, 0)))
+        return inputs, specs
+
+    def _spec(self, lead):
+        """Block of one program in an array (*lead, n_pad): (*lead, BLOCK)."""
+        zeros = (0,) * len(lead)
+        return pl.BlockSpec((*lead, self.s.block), lambda i: (*zeros, i))
+
+    def _run(self, kernel, inputs, in_specs, out_leads):
+        kernel = functools.partial(kernel, s=self.s, has_shared=bool(self.n_shared),
+                                   has_rows=bool(self.n_rows))
+        if self.implementation == "xla":  # the arrays themselves stand in for the refs
+            sinks = [_Sink() for _ in out_leads]
+            kernel(*inputs, *sinks)
+            return [x.array() for x in sinks]
+        compiler_params = None
+        if self.implementation == "pallas":
+            from jax.experimental.pallas import triton as plgpu
+
+            compiler_params = plgpu.CompilerParams(num_warps=self.num_warps, num_stages=1)
+        return pl.pallas_call(
+            kernel,
+            out_shape=[jax.ShapeDtypeStruct((*lead, self.n_pad), self.s.dtype)
+                       for lead in out_leads],
+            grid=(self.n_pad // self.s.block,),
+            in_specs=in_specs,
+            out_specs=[self._spec(lead) for lead in out_leads],
+            compiler_params=compiler_params,
+            interpret=self.implementation == "pallas-interpret",
+            name="fused_summary_rollout",
+        )(*inputs)
+
+    def forward(self, shared, rows, ref6, save=False):
+        """[summary rows (len(_SUMMARY_ROWS), n_pad)] and with save the stored carries
+        (T, _N_STORED, n_pad)."""
+        inputs, specs = self._inputs(shared, rows, ref6)
+        leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, _N_STORED)] if save else [])
+        return self._run(functools.partial(_forward_kernel, save=save), inputs, specs, leads)
+
+    def backward(self, shared, rows, ref6, carries, ct_out, perturbed):
+        """Per-robot cotangents (len(perturbed), n) of the perturbed slots from the summary
+        rows' cotangents ct_out (len(_SUMMARY_ROWS), n)."""
+        inputs, specs = self._inputs(shared, rows, ref6)
+        inputs += [carries, jnp.pad(ct_out, ((0, 0), (0, self.n_pad - self.n)))]
+        specs += [self._spec((self.s.ticks, _N_STORED)), self._spec((len(_SUMMARY_ROWS),))]
+        (grad,) = self._run(functools.partial(_backward_kernel, perturbed=tuple(perturbed)),
+                            inputs, specs, [(len(perturbed),)])
+        return grad[:, :self.n]
+
+
+def _summary_rows(program: _Program, shared, rows, ref6):
+    """Summary rows (len(_SUMMARY_ROWS), n) of the closed loop, with a reverse-mode rule: the
+    forward pass also stores every tick's carry, the reverse pass (``_backward_kernel``) runs
+    the ticks backwards, recomputing each from its carry. Cotangents are computed only for the
+    inputs being differentiated (symbolic zeros tell which)."""
+    n = program.n
+
+    @jax.custom_vjp
+    def run(shared, rows, ref6):
+        return program.forward(shared, rows, ref6)[0][:, :n]
+
+    def fwd(shared, rows, ref6):
+        if ref6.perturbed:
+            raise ValueError("fused_summary_rollout is not differentiable with respect to the "
+                             "reference trajectory (differentiate rollout.rollout instead)")
+        shared_v, rows_v = [x.value for x in shared], [x.value for x in rows]
+        out, carries = program.forward(shared_v, rows_v, ref6.value, save=True)
+        marks = ([() if x.perturbed else None for x in shared],
+                 [() if x.perturbed else None for x in rows])
+        return out[:, :n], (shared_v, rows_v, ref6.value, carries, marks)
+
+    def bwd(res, ct_out):
+        shared_v, rows_v, ref6_v, carries, (shared_marks, row_marks) = res
+        perturbed = ([("shared", i) for i, m in enumerate(shared_marks) if m is not None]
+                     + [("row", i) for i, m in enumerate(row_marks) if m is not None])
+        ct_shared, ct_rows = [None] * len(shared_v), [None] * len(rows_v)
+        if perturbed and not isinstance(ct_out, jax.custom_derivatives.SymbolicZero):
+            grad = program.backward(shared_v, rows_v, ref6_v, carries, ct_out, perturbed)
+            for k, (kind, i) in enumerate(perturbed):
+                if kind == "shared":
+                    ct_shared[i] = jnp.sum(grad[k])
+                else:
+                    ct_rows[i] = grad[k]
+        return ct_shared, ct_rows, None
+
+    run.defvjp(fwd, bwd, symbolic_zeros=True)
+    return run(shared, rows, ref6)
 
 
 def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarParams,
@@ -328,7 +576,7 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
                           theta0=None, omega0=None, integrator: str = "euler",
                           substeps: int = 1, block: int = 128, num_warps: int = 4,
                           singularity_check: bool = True,
-                          implementation: str | None = None, remat: bool = False) -> Summary:
+                          implementation: str | None = None) -> Summary:
     """Summary of the closed loop over the reference's ticks, the whole horizon in one kernel.
 
     Same result as ``rollout(AnalyticPlant(plant_params, integrator, substeps), model_params,
@@ -348,10 +596,15 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     multiple of it. num_warps: Triton warps per program ("pallas" only).
 
     Returns a ``rollout.Summary`` whose fields have a leading (B,) axis when any input is
-    batched, else the unbatched shapes of ``rollout``'s summary. The "xla" implementation is
-    differentiable (e.g. d loss / d gains passed as jit arguments); remat=True checkpoints each
-    tick (``jax.checkpoint``), so reverse mode stores only the carry per tick. The Pallas
-    implementations are forward only (the kernel has no autodiff rule).
+    batched, else the unbatched shapes of ``rollout``'s summary.
+
+    Differentiable in reverse mode in every implementation, with respect to the params, the
+    gains and the initial state (not the reference): the forward pass then also stores each
+    tick's carry (T x 20 values per robot: T * 20 * B * itemsize bytes, e.g. 410 MB for 5 s of
+    1,024 robots in float32) and a second kernel runs the ticks backwards, recomputing each from
+    its carry and differentiating it with ``jax.vjp`` on the robots' rows. The summary's maxima
+    and minima have the subgradients ``jnp.maximum``/``minimum`` give; counts and ``failed``
+    have none. Forward-only calls store nothing.
     """
     config = ctl.ControllerConfig() if config is None else config
     if integrator not in INTEGRATORS:
@@ -396,42 +649,13 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     n = 1 if batch is None else batch
     xla = implementation == "xla"
     n_pad = n if xla else -(-n // block) * block
-    inputs, in_specs = [], []
-    if packer.shared:
-        inputs.append(jnp.stack(packer.shared))
-        in_specs.append(pl.BlockSpec((len(packer.shared),), lambda i: (0,)))
-    if packer.rows:
-        rows = jnp.stack(packer.rows)
-        inputs.append(jnp.pad(rows, ((0, 0), (0, n_pad - n)), mode="edge"))
-        in_specs.append(pl.BlockSpec((len(packer.rows), block), lambda i: (0, i)))
-    inputs.append(jnp.concatenate([th_ref, w_ref, a_ref], axis=1).astype(dtype))
-    in_specs.append(pl.BlockSpec((ticks, 6), lambda i: (0, 0)))
-
-    kernel = functools.partial(
-        _kernel, slots=slots, has_shared=bool(packer.shared), has_rows=bool(packer.rows),
-        config=config, integrator=integrator, substeps=substeps,
-        singularity_check=singularity_check, block=n_pad if xla else block, ticks=ticks,
-        dtype=dtype, remat=remat and xla)
-    if xla:  # the arrays themselves stand in for the kernel's refs
-        rows_out = _RowSink(len(_SUMMARY_ROWS))
-        kernel(*inputs, rows_out)
-        out = jnp.stack(rows_out.rows)
-    else:
-        compiler_params = None
-        if implementation == "pallas":
-            from jax.experimental.pallas import triton as plgpu
-
-            compiler_params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-        out = pl.pallas_call(
-            kernel,
-            out_shape=jax.ShapeDtypeStruct((len(_SUMMARY_ROWS), n_pad), dtype),
-            grid=(n_pad // block,),
-            in_specs=in_specs,
-            out_specs=pl.BlockSpec((len(_SUMMARY_ROWS), block), lambda i: (0, i)),
-            compiler_params=compiler_params,
-            interpret=implementation == "pallas-interpret",
-            name="fused_summary_rollout",
-        )(*inputs)[:, :n]
+    program = _Program(
+        _Statics(slots, config, integrator, substeps, singularity_check,
+                 block=n_pad if xla else block, ticks=ticks, dtype=dtype),
+        implementation, n=n, n_pad=n_pad, n_shared=len(packer.shared),
+        n_rows=len(packer.rows), num_warps=num_warps)
+    ref6 = jnp.concatenate([th_ref, w_ref, a_ref], axis=1).astype(dtype)
+    out = _summary_rows(program, packer.shared, packer.rows, ref6)
     row = dict(zip(_SUMMARY_ROWS, out))
 
     def pair(a, b):

@@ -196,29 +196,59 @@ def test_float32_matches_rollout(quantize, implementation):
         assert_summaries_equal(got, want, rtol=1e-5)
 
 
+def _subjaxprs(eqn):
+    for v in eqn.params.values():
+        for sub in v if isinstance(v, (tuple, list)) else (v,):
+            if isinstance(sub, jex.core.ClosedJaxpr):
+                yield sub.jaxpr
+            elif isinstance(sub, jex.core.Jaxpr):
+                yield sub
+
+
 def _primitives(jaxpr, names):
     for eqn in jaxpr.eqns:
         names.add(eqn.primitive.name)
-        for v in eqn.params.values():
-            for sub in v if isinstance(v, (tuple, list)) else (v,):
-                if isinstance(sub, jex.core.ClosedJaxpr):
-                    _primitives(sub.jaxpr, names)
-                elif isinstance(sub, jex.core.Jaxpr):
-                    _primitives(sub, names)
+        for sub in _subjaxprs(eqn):
+            _primitives(sub, names)
     return names
+
+
+def _pallas_calls(jaxpr):
+    """Every pallas_call equation in jaxpr, also inside custom_vjp and jit calls."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            found.append(eqn)
+        else:
+            for sub in _subjaxprs(eqn):
+                found += _pallas_calls(sub)
+    return found
+
+
+def _assert_lowers_to_triton(fn, args):
+    """Every primitive of every kernel in fn has a Triton lowering rule (and is listed in
+    TRITON_PRIMITIVES), and fn lowers to Triton IR for CUDA. Returns the number of kernels."""
+    from jax._src.pallas.triton import lowering
+
+    rules = {str(k) for k in lowering.triton_lowering_rules}
+    calls = _pallas_calls(jax.make_jaxpr(fn)(*args).jaxpr)
+    for call in calls:
+        used = _primitives(call.params["jaxpr"], set())
+        assert used <= set(TRITON_PRIMITIVES) <= rules, (used - set(TRITON_PRIMITIVES),
+                                                         set(TRITON_PRIMITIVES) - rules)
+    text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert "xla.gpu.triton" in text or "triton_kernel_call" in text
+    return len(calls)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_kernel_lowers_to_triton_for_cuda(dtype):
     """Every primitive in the kernel has a Triton lowering rule, and the whole kernel lowers
     to Triton IR for CUDA (no GPU needed); both integrators, filter and delay on."""
-    from jax._src.pallas.triton import lowering
-
     ref = reference(0.02, dtype)
     p = VIRTUAL.astype(dtype)
     gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
     theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
-    rules = {str(k) for k in lowering.triton_lowering_rules}
     plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
                                     perturbed_plants(np.random.default_rng(4), 300))
     for integrator, substeps, cfg in (
@@ -236,13 +266,28 @@ def test_kernel_lowers_to_triton_for_cuda(dtype):
 
         for fn, args in ((constants, (theta0, ref, None, None)),
                          (loaded, (theta0, ref, plants, p))):
-            jaxpr = jax.make_jaxpr(fn)(*args)
-            (call,) = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "pallas_call"]
-            used = _primitives(call.params["jaxpr"], set())
-            assert used <= set(TRITON_PRIMITIVES) <= rules, used - rules
-            lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
-            text = lowered.as_text()
-            assert "xla.gpu.triton" in text or "triton_kernel_call" in text
+            assert _assert_lowers_to_triton(fn, args) == 1
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_gradient_kernels_lower_to_triton_for_cuda(dtype):
+    """The reverse pass (saving forward kernel + backward kernel) lowers to Triton too, for
+    shared gains, per-robot plants and a traced initial state; RK4, filter and delay on."""
+    ref = reference(0.02, dtype)
+    p = VIRTUAL.astype(dtype)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
+    theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
+    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
+                                    perturbed_plants(np.random.default_rng(4), 300))
+    cfg = ctl.ControllerConfig(velocity_cutoff_hz=50.0, delay_ticks=1)
+
+    def loss(g, theta0, plant):
+        s = fused_summary_rollout(plant, p, g, ref, cfg, theta0, integrator="rk4",
+                                  substeps=2, implementation="pallas")
+        return jnp.sum(s.sse) + jnp.sum(s.max_tau)
+
+    assert _assert_lowers_to_triton(jax.grad(loss, argnums=(0, 1, 2)),
+                                    (gains, theta0, plants)) == 2
 
 
 def test_bad_inputs_are_rejected():
@@ -263,8 +308,8 @@ def test_bad_inputs_are_rejected():
         fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, integrator="midpoint")
 
 
-@pytest.mark.parametrize("remat", [False, True])
-def test_xla_gradient_matches_rollout_gradient(remat):
+@pytest.mark.parametrize("implementation", ["xla", "pallas-interpret"])
+def test_gradient_matches_rollout_gradient(implementation):
     """d (sum of sse + 1e-3 sum of squared torque) / d gains through the "xla" body equals the
     same gradient through ``rollout`` (float64, quantised encoder with its straight-through
     gradient, filter, Stribeck friction and the integral term)."""
@@ -278,7 +323,7 @@ def test_xla_gradient_matches_rollout_gradient(remat):
 
     def loss_fused(g):
         s = fused_summary_rollout(plant, VIRTUAL, g, ref, cfg, theta0, integrator="euler",
-                                  implementation="xla", remat=remat)
+                                  implementation=implementation)
         return jnp.sum(s.sse) + 1e-3 * jnp.sum(s.sum_tau2)
 
     def loss_rollout(g):
@@ -295,3 +340,68 @@ def test_xla_gradient_matches_rollout_gradient(remat):
         w = np.asarray(getattr(want, name))
         assert np.all(np.abs(w) > 0), name  # every gain moves the loss
         np.testing.assert_allclose(np.asarray(getattr(got, name)), w, rtol=1e-9, err_msg=name)
+
+
+@IMPLEMENTATIONS
+def test_gradient_of_per_robot_inputs_and_maxima(implementation):
+    """Reverse mode with respect to per-robot gains, a per-robot plant parameter, the initial
+    angles and the shared model's friction, of a loss on the maxima (peak error, peak torque,
+    the singularity measures) as well as the sums: equal to autodiff of ``rollout`` (float64,
+    Euler x 2 substeps, one-tick delay, saturating torque limit, singularity check on; RK4's
+    reverse pass takes XLA's CPU compiler minutes, its lowering is checked above)."""
+    rng = np.random.default_rng(7)
+    n = 3
+    ref = reference(0.1 if implementation == "xla" else 0.03)  # the interpreter is slow
+    cfg = ctl.ControllerConfig(delay_ticks=1)
+    model = VIRTUAL.replace(actuators=VIRTUAL.actuators.replace(
+        torque_limit=jnp.asarray([0.45, 0.45])))
+    gains = per_robot_gains(rng, n)
+    viscous = jnp.asarray(rng.uniform(0.5, 1.5, (n, 2))) * VIRTUAL.actuators.viscous
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 2e-3)
+    coulomb = model.actuators.coulomb
+
+    def loss(s):
+        return (jnp.sum(s.sse) + 10.0 * jnp.sum(s.max_error) + 1e-3 * jnp.sum(s.max_tau)
+                + 1e-6 * jnp.sum(s.min_type1 + s.min_type2))
+
+    def with_(viscous, coulomb):
+        plant = VIRTUAL.replace(actuators=jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (n,) + x.shape), VIRTUAL.actuators)
+            .replace(viscous=viscous))
+        return plant, model.replace(actuators=model.actuators.replace(coulomb=coulomb))
+
+    def loss_fused(gains, viscous, theta0, coulomb):
+        plant, m = with_(viscous, coulomb)
+        return loss(fused_summary_rollout(plant, m, gains, ref, cfg, theta0,
+                                          integrator="euler", substeps=2,
+                                          implementation=implementation))
+
+    def loss_rollout(gains, viscous, theta0, coulomb):
+        plant, m = with_(viscous, coulomb)
+        return loss(batched_rollout(plant, m, gains, ref, cfg, theta0, jnp.zeros(2), "euler",
+                                    2, True, batch=n))
+
+    args = (gains, viscous, theta0, coulomb)
+    saturated = batched_rollout(*with_(viscous, coulomb), gains, ref, cfg, theta0,
+                                jnp.zeros(2), "euler", 2, True, batch=n).saturated_ticks
+    saturated = np.asarray(saturated)
+    assert np.any(saturated > 0) and np.all(saturated < len(ref[0]))  # active at times
+    got = jax.jit(jax.grad(loss_fused, argnums=(0, 1, 2, 3)))(*args)
+    want = jax.grad(loss_rollout, argnums=(0, 1, 2, 3))(*args)
+    for g, w, name in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want),
+                          ("kp", "kv", "ki", "viscous", "theta0", "coulomb")):
+        assert np.any(np.abs(np.asarray(w)) > 0), name
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-8, atol=1e-12,
+                                   err_msg=name)
+
+
+def test_gradient_with_respect_to_the_reference_is_refused():
+    ref = reference(0.02)
+
+    def loss(th_ref):
+        s = fused_summary_rollout(VIRTUAL, VIRTUAL, ctl.Gains.paper_hardware(),
+                                  (th_ref, ref[1], ref[2]), implementation="xla")
+        return jnp.sum(s.sse)
+
+    with pytest.raises(ValueError, match="reference trajectory"):
+        jax.grad(loss)(ref[0])
