@@ -21,6 +21,7 @@ The C runtime (export/) implements exactly this sequence; the parity tests hold 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -105,6 +106,18 @@ class ControllerConfig:
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+    def to_dict(self) -> dict:
+        """Every setting, JSON-ready (what the runtime must run for the gains to hold)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControllerConfig":
+        """From ``to_dict``'s keys; a key left out takes its default; ValueError on others."""
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown controller setting(s) {unknown}")
+        return cls(**d)
 
     @property
     def filter_coefficient(self) -> float:

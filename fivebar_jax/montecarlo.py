@@ -413,22 +413,9 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
                      "device_kind": devices[0].platform, "chunk_size": chunk_size,
                      "path": "fused" if fused_applies(setup) else "rollout",
                      "dtype": str(jnp.asarray(reference[0]).dtype),
-                     "controller": controller_dict(config)},
+                     "controller": config.to_dict()},
         "statistics": statistics(samples),
         "samples": samples,
         "envelope": envelope,
         "timing": {"wall_s": wall, "steps_per_s": n * ticks / wall},
     }
-
-
-def controller_dict(config: ctl.ControllerConfig) -> dict:
-    """The ControllerConfig as JSON (what the runtime must run for the gains to hold)."""
-    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-
-
-def controller_from_dict(d: dict) -> ctl.ControllerConfig:
-    names = {f.name for f in dataclasses.fields(ctl.ControllerConfig)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"controller: unknown key(s) {unknown}")
-    return ctl.ControllerConfig(**d)

@@ -5,16 +5,29 @@ from __future__ import annotations
 import os
 import tempfile
 
-import matplotlib
+import numpy as np
+from tqdm.auto import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from fivebar_jax.atomic import write_json_atomic  # noqa: E402
+from fivebar_jax.atomic import write_json_atomic
 
 __all__ = ["plt", "save_figure", "write_summary", "progress", "to_jsonable"]
+
+
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, imported on first use (progress bars and JSON
+    summaries do not pay for it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+    return matplotlib.pyplot
+
+
+def __getattr__(name):  # ``from fivebar_jax.reporting import plt``
+    if name == "plt":
+        return _pyplot()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def save_figure(fig, path, dpi: int = 120) -> str:
@@ -27,7 +40,7 @@ def save_figure(fig, path, dpi: int = 120) -> str:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
         os.replace(tmp, path)
     finally:
-        plt.close(fig)
+        _pyplot().close(fig)
         if os.path.exists(tmp):
             os.unlink(tmp)
     return str(path)

@@ -525,13 +525,13 @@ def tune_gains(plant_params: FiveBarParams, model_params: FiveBarParams, referen
         "history": rec.history,
         "initial_gains": ctl.Gains.to_dict(_to_numpy_gains(init)),
         "stability": st.stability_margins(gains, problem.config, min_decay_rate),
-        "stability_configs": [mc.controller_dict(c) for c in region.cfgs],
+        "stability_configs": [c.to_dict() for c in region.cfgs],
         "weights": problem.weights.to_dict(),
         "bounds": dataclasses.asdict(region.gain_map.bounds),
         "risk": problem.risk,
         "n_plants": int(np.asarray(problem.plants.extra_delay).shape[0]),
         "n_references": int(problem.references[0].shape[0]),
-        "controller": mc.controller_dict(problem.config),
+        "controller": problem.config.to_dict(),
     }
     return gains, report
 

@@ -258,11 +258,12 @@ def controller_from_log(log):
     model = params_from_dict(meta["model_params"])
     gains = Gains.from_dict(meta["gains"])
     c = meta.get("controller", {})
-    config = ControllerConfig(
-        rate_hz=float(meta.get("rate_hz", log.rate_hz)), quantize=bool(c.get("quantize", True)),
-        velocity_cutoff_hz=c.get("velocity_cutoff_hz"), delay_ticks=int(c.get("delay_ticks", 0)),
-        integral_limit=float(c.get("integral_limit", 0.05)),
-        saturate=bool(c.get("saturate", True)))
+    try:
+        config = ControllerConfig.from_dict(
+            {"rate_hz": float(meta.get("rate_hz", log.rate_hz)),
+             **(c if isinstance(c, dict) else {})})
+    except ValueError as exc:
+        raise ValueError(f"{log.path}: sidecar: {exc}") from None
     return model, gains, config
 
 

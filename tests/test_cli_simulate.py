@@ -91,3 +91,16 @@ def test_paper_reproduction(tmp_path):
     for f in res["figures"]:
         assert Path(f).stat().st_size > 1000
     assert (tmp_path / "paper_reproduction.json").exists()
+
+
+def test_progress_bars_and_summaries_do_not_import_matplotlib(tmp_path):
+    code = ("import sys\n"
+            "from fivebar_jax import montecarlo, tuning\n"
+            "from fivebar_jax.reporting import progress, write_summary\n"
+            f"write_summary({str(tmp_path / 's.json')!r}, {{'a': 1}})\n"
+            "list(progress(range(3), disable=True))\n"
+            "assert 'matplotlib' not in sys.modules, 'matplotlib imported'\n"
+            "from fivebar_jax.reporting import plt\n"
+            "assert plt.get_backend().lower() == 'agg'\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    assert json.loads((tmp_path / "s.json").read_text()) == {"a": 1}

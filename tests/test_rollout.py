@@ -1,8 +1,11 @@
 """Closed loop: controller behaviour, batching, dtypes and gradients against finite differences."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import fivebar_jax as fb
 from fivebar_jax import control as ctl
@@ -230,3 +233,16 @@ def test_batched_summary_metrics_and_unclosable_loop_is_a_failure():
     _, bad = rollout(AnalyticPlant(VIRTUAL), VIRTUAL, ctl.Gains.paper_hardware(),
                      traj.reference, record=False, geometry=short)
     assert bool(bad.failed)
+
+
+def test_controller_config_json_round_trip():
+    cfg = ctl.ControllerConfig(rate_hz=500.0, quantize=False, velocity_cutoff_hz=80.0,
+                               delay_ticks=1, integral_limit=0.2, saturate=False)
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert ctl.ControllerConfig.from_dict(d) == cfg
+    assert ctl.ControllerConfig.from_dict({"delay_ticks": 1}) == ctl.ControllerConfig(
+        delay_ticks=1)
+    with pytest.raises(ValueError, match=r"unknown controller setting\(s\) \['gain'\]"):
+        ctl.ControllerConfig.from_dict({"gain": 2})
+    with pytest.raises(ValueError, match="delay_ticks"):
+        ctl.ControllerConfig.from_dict({"delay_ticks": 3})

@@ -242,7 +242,7 @@ def test_fivebar_tune_cli_writes_stable_gains(tmp_path):
     assert rc == 0
     doc = json.loads(out.read_text())
     gains = ctl.Gains.from_dict(doc)
-    cfg = mc.controller_from_dict(doc["controller"])
+    cfg = ctl.ControllerConfig.from_dict(doc["controller"])
     st.check_gains(gains, cfg)
     assert len(doc["kp"]) == 2 and doc["loss"] <= doc["initial_loss"]
     assert doc["trajectories"]["periods_s"] == list(PERIODS)

@@ -69,13 +69,11 @@ def _read_gains(path):
 def _config(d: dict, args):
     from fivebar_jax.control import ControllerConfig
 
-    fields = ("rate_hz", "quantize", "velocity_cutoff_hz", "delay_ticks", "integral_limit",
-              "saturate")
     given = d.get("controller", {}) if isinstance(d.get("controller"), dict) else {}
-    unknown = sorted(set(given) - set(fields))
-    if unknown:
-        raise ValueError(f"gains JSON: unknown controller setting(s) {unknown}")
-    return controller_config(args, ControllerConfig(**given))
+    try:
+        return controller_config(args, ControllerConfig.from_dict(given))
+    except ValueError as exc:
+        raise ValueError(f"gains JSON: {exc}") from None
 
 
 def run(args) -> int:

@@ -102,6 +102,7 @@ def run(args) -> int:
     from fivebar_jax import montecarlo as mc
     from fivebar_jax.commands.simulate import resolve_params
     from fivebar_jax.commands.tune import read_gains_json, read_uncertainty
+    from fivebar_jax.control import ControllerConfig
     from fivebar_jax.reporting import write_summary
     from fivebar_jax.stability import check_gains, stability_margins
 
@@ -115,8 +116,8 @@ def run(args) -> int:
     plant_p = resolve_params(args.params, None)
     model_p = resolve_params(args.model_params, plant_p)
     gains, doc = read_gains_json(args.gains)
-    config = mc.controller_from_dict(doc["controller"]) if isinstance(
-        doc.get("controller"), dict) else mc.controller_from_dict({})
+    config = ControllerConfig.from_dict(doc["controller"] if isinstance(
+        doc.get("controller"), dict) else {})
     check_gains(gains, config)
     unc = read_uncertainty(args.uncertainty)
     changes = {k: v for k, v in (("sensor_noise_counts", args.sensor_noise),

@@ -55,22 +55,13 @@ def resolve_params(spec, default):
 
 def resolve_gains(args):
     import dataclasses
-    import json
 
     import jax.numpy as jnp
 
+    from fivebar_jax.commands.tune import read_gains_json
     from fivebar_jax.control import Gains, validate_gains
 
-    if args.gains:
-        try:
-            with open(args.gains) as f:
-                gains = Gains.from_dict(json.load(f))
-        except FileNotFoundError:
-            raise ValueError(f"{args.gains}: no such file") from None
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"{args.gains}: not a gains JSON with kp, kv, ki ({exc})") from None
-    else:
-        gains = Gains.paper_simulation()
+    gains = read_gains_json(args.gains)[0] if args.gains else Gains.paper_simulation()
     for name in ("kp", "kv", "ki"):
         v = getattr(args, name)
         if v is not None:
@@ -136,9 +127,7 @@ def run(args) -> int:
         ref = traj.reference[k]
         cols[f"{name}2_ref"], cols[f"{name}5_ref"] = ref[:, 0], ref[:, 1]
     meta = {"source": "fivebar simulate", "rate_hz": config.rate_hz, "gains": gains.to_dict(),
-            "units": "SI", "robot_id": "analytic-plant", "controller": {
-                "quantize": config.quantize, "velocity_cutoff_hz": config.velocity_cutoff_hz,
-                "delay_ticks": config.delay_ticks},
+            "units": "SI", "robot_id": "analytic-plant", "controller": config.to_dict(),
             "plant_params": params_to_dict(plant_p)}
     write_log(log_path, cols, meta)
     figures = plots.run_figures(args.out, traj, trace, xy, plant_p.actuators.torque_limit)
