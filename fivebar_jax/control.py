@@ -117,7 +117,10 @@ class ControllerConfig:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"unknown controller setting(s) {unknown}")
-        return cls(**d)
+        try:
+            return cls(**d)
+        except TypeError as exc:  # e.g. a string where a number belongs
+            raise ValueError(f"bad controller setting: {exc}") from None
 
     @property
     def filter_coefficient(self) -> float:

@@ -246,3 +246,5 @@ def test_controller_config_json_round_trip():
         ctl.ControllerConfig.from_dict({"gain": 2})
     with pytest.raises(ValueError, match="delay_ticks"):
         ctl.ControllerConfig.from_dict({"delay_ticks": 3})
+    with pytest.raises(ValueError, match="bad controller setting"):
+        ctl.ControllerConfig.from_dict({"rate_hz": "fast"})
