@@ -169,6 +169,12 @@ def ctc_torque(model: FiveBarParams, gains: Gains, theta, omega, theta_ref, omeg
     return inverse_dynamics(model, theta, omega, alpha_cmd)
 
 
+def quantization_rms(model: FiveBarParams) -> float:
+    """q / sqrt(12) [rad], the RMS of the encoder's rounding error (mean of the two joints'
+    resolutions q): the floor under the RMS error a quantised loop can show."""
+    return float(np.mean(np.asarray(model.actuators.encoder_resolution)) / np.sqrt(12.0))
+
+
 def commanded_acceleration(gains: Gains, e, e_dot, int_e, alpha_ref):
     """alpha_ref + Kp e + Kv e_dot + Ki int_e [rad/s^2], joint by joint (element-wise: (..., 2)
     arrays, or one joint's components with that joint's gains, as in ``fused``)."""

@@ -248,3 +248,13 @@ def test_controller_config_json_round_trip():
         ctl.ControllerConfig.from_dict({"delay_ticks": 3})
     with pytest.raises(ValueError, match="bad controller setting"):
         ctl.ControllerConfig.from_dict({"rate_hz": "fast"})
+
+
+def test_quantization_rms_is_the_rounding_error_rms():
+    model = fb.FiveBarParams.virtual_robot()
+    q = np.asarray(model.actuators.encoder_resolution)
+    theta = np.random.default_rng(0).uniform(-3, 3, (200_000, 2))
+    reading = np.asarray(ctl.quantize(model, jnp.asarray(theta)))
+    per_joint = np.sqrt(np.mean((reading - theta) ** 2, axis=0))
+    np.testing.assert_allclose(per_joint, q / np.sqrt(12.0), rtol=1e-2)
+    assert ctl.quantization_rms(model) == pytest.approx(float(np.mean(per_joint)), rel=1e-2)

@@ -97,12 +97,11 @@ def run(args) -> int:
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import numpy as np
 
     from fivebar_jax import montecarlo as mc
     from fivebar_jax.commands.simulate import resolve_params
     from fivebar_jax.commands.tune import read_gains_json, read_uncertainty
-    from fivebar_jax.control import ControllerConfig
+    from fivebar_jax.control import ControllerConfig, quantization_rms
     from fivebar_jax.reporting import write_summary
     from fivebar_jax.stability import check_gains, stability_margins
 
@@ -131,7 +130,7 @@ def run(args) -> int:
                                integrator=args.integrator, substeps=args.substeps)
     stats = report["statistics"]
     os.makedirs(args.out, exist_ok=True)
-    floor = float(np.mean(np.asarray(model_p.actuators.encoder_resolution)) / np.sqrt(12.0))
+    floor = quantization_rms(model_p)
     figures = [plot_histograms(os.path.join(args.out, "histograms.png"), report["samples"],
                                stats)]
     if report["envelope"] is not None:

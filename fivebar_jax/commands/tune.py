@@ -193,7 +193,7 @@ def run(args) -> int:
     from fivebar_jax import tuning as tu
     from fivebar_jax.atomic import write_json_atomic
     from fivebar_jax.commands.simulate import resolve_params
-    from fivebar_jax.control import Gains
+    from fivebar_jax.control import Gains, quantization_rms
     from fivebar_jax.params import params_to_dict
     from fivebar_jax.reporting import to_jsonable, write_summary
 
@@ -237,7 +237,7 @@ def run(args) -> int:
     after = tu.evaluate_gains(plant_p, model_p, gains, evaluation, config, args.integrator,
                               args.substeps)
     rms = lambda r: np.sqrt(np.mean(r["rms_error"] ** 2, axis=1))  # noqa: E731  both joints
-    floor = float(np.mean(np.asarray(model_p.actuators.encoder_resolution)) / np.sqrt(12.0))
+    floor = quantization_rms(model_p)
 
     out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
     os.makedirs(out_dir, exist_ok=True)
