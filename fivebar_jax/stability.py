@@ -56,11 +56,17 @@ def routh_ratio(gains: Gains):
     return ki / (kv * kp)
 
 
+def _continuous_joints(gains: Gains) -> np.ndarray:
+    """Per joint (2,) bool: finite, kp, kv > 0, ki >= 0 and kv kp > ki (Routh-Hurwitz)."""
+    kp, kv, ki = _per_joint(gains)
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(kp) & np.isfinite(kv) & np.isfinite(ki) & (kp > 0) & (kv > 0)
+                & (ki >= 0) & (ki < kv * kp))
+
+
 def continuous_stable(gains: Gains) -> bool:
     """True iff kp, kv > 0, ki >= 0 and kv kp > ki for both joints (finite values)."""
-    kp, kv, ki = _per_joint(gains)
-    ok = np.isfinite(kp) & np.isfinite(kv) & np.isfinite(ki) & (kp > 0) & (kv > 0) & (ki >= 0)
-    return bool(np.all(ok) and np.all(ki < kv * kp))
+    return bool(np.all(_continuous_joints(gains)))
 
 
 def continuous_poles(kp: float, kv: float, ki: float) -> np.ndarray:
@@ -198,10 +204,7 @@ def joints_stable(gains: Gains, config: ControllerConfig | None = None,
     """Per joint (2,) bool: in the continuous region, and every discrete pole decays at least
     at ``min_decay_rate`` [1/s] (rho <= exp(-min_decay_rate dt)) at the controller's rate."""
     config = ControllerConfig() if config is None else config
-    kp, kv, ki = _per_joint(gains)
-    with np.errstate(invalid="ignore"):
-        ok = (np.isfinite(kp) & np.isfinite(kv) & np.isfinite(ki) & (kp > 0) & (kv > 0)
-              & (ki >= 0) & (ki < kv * kp))
+    ok = _continuous_joints(gains)
     if ok.any():
         rho = spectral_radius(gains, config)
         ok &= rho <= max_spectral_radius(config, min_decay_rate)
@@ -265,7 +268,7 @@ def stability_margins(gains: Gains, config: ControllerConfig | None = None,
         "continuous_stable": continuous_stable(gains),
         "routh_ratio": routh_ratio(gains).tolist(),
         "continuous_slowest_decay_per_s": slowest,
-        "sampled_data_stable": sampled_data_stable(gains, config, min_decay_rate),
+        "sampled_data_stable": bool(np.all(_continuous_joints(gains) & (rho <= rho_max))),
         "spectral_radius": rho.tolist(),
         "spectral_radius_bound": rho_max,
         "discrete_slowest_decay_per_s": decay,

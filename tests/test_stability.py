@@ -189,6 +189,14 @@ def test_gain_margin_brackets_the_stability_boundary():
     report = st.stability_margins(Gains.paper_hardware(), cfg)
     assert report["sampled_data_stable"] and report["continuous_stable"]
     assert len(report["gain_margin"]) == 2 and report["spectral_radius"][0] < 1
+    # the report's verdicts are the checks' (continuous unstable; discrete unstable at 1 kHz)
+    for g in (gains(100.0, 10.0, 2000.0), gains(1e7, 1e4, 10.0), Gains.paper_hardware()):
+        r = st.stability_margins(g, cfg)
+        assert r["continuous_stable"] == st.continuous_stable(g)
+        assert r["sampled_data_stable"] == st.sampled_data_stable(g, cfg)
+    assert not st.continuous_stable(gains(100.0, 10.0, 2000.0))
+    assert st.continuous_stable(gains(1e7, 1e4, 10.0))
+    assert not st.sampled_data_stable(gains(1e7, 1e4, 10.0), cfg)
 
 
 def test_stable_map_stays_inside_bounds_and_decay_margin():
