@@ -272,16 +272,24 @@ def _check_keys(where, d, expected, optional):
 
 def load_params(path) -> FiveBarParams:
     """Read params JSON (what ``fivebar identify`` writes); ParamsError on any problem."""
+    return load_params_and_bytes(path)[0]
+
+
+def load_params_and_bytes(path) -> tuple[FiveBarParams, bytes]:
+    """(params, the file's bytes) from one read (e.g. to hash exactly what was parsed)."""
     try:
-        with open(path) as f:
-            d = json.load(f)
+        with open(path, "rb") as f:
+            raw = f.read()
+        d = json.loads(raw)
     except FileNotFoundError:
         raise ParamsError(f"{path}: no such file") from None
     except json.JSONDecodeError as exc:
         raise ParamsError(f"{path}: malformed JSON: {exc.msg} at line {exc.lineno} "
                           f"column {exc.colno}") from None
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f"{path}: not UTF-8 text ({exc.reason})") from None
     try:
-        return params_from_dict(d)
+        return params_from_dict(d), raw
     except ParamsError as exc:
         raise ParamsError(f"{path}: {exc}") from None
 

@@ -83,12 +83,10 @@ def run(args) -> int:
     jax.config.update("jax_enable_x64", True)
 
     from fivebar_jax.export import gainfile as gfm
-    from fivebar_jax.params import load_params
+    from fivebar_jax.params import load_params_and_bytes
     from fivebar_jax.reporting import write_summary
 
-    params = load_params(args.params)
-    with open(args.params, "rb") as f:
-        params_bytes = f.read()
+    params, params_bytes = load_params_and_bytes(args.params)
     gains_bytes, gains_doc, gains = _read_gains(args.gains)
     config = _config(gains_doc, args)
     limits = gfm.Limits()
