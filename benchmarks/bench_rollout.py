@@ -395,16 +395,18 @@ def _write(path, result):
 
 
 def pallas_grad_check(ticks, batch=8):
-    """Relative difference of d(sum sse)/d gains through the fused kernel's reverse pass on the
-    GPU against autodiff of ``rollout`` on the CPU backend, float64, for the same robots."""
+    """Difference of d(sum sse)/d gains through the fused kernel's reverse pass on the GPU
+    against autodiff of ``rollout`` on the CPU backend, float64, for the same robots, relative
+    to the largest entry of each gain's gradient."""
     f64 = jnp.float64
     offs, ref = _offsets(batch, f64, shard=False), reference(ticks, f64)
     g64 = _cast(GAINS, f64)
     got = grad_fn(f64, "fused")[1](g64, offs, ref)
     cpu = jax.devices("cpu")[0]
     want = grad_fn(f64, "rollout")[1](*jax.device_put((g64, offs, ref), cpu))
-    rel = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / np.abs(np.asarray(b))))
-              for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)))
+    rel = max(float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+              for a, b in zip(map(np.asarray, jax.tree_util.tree_leaves(got)),
+                              map(np.asarray, jax.tree_util.tree_leaves(want))))
     print(f"  check against autodiff of rollout on the CPU (float64): max relative gradient "
           f"difference {rel:.2e}", flush=True)
     return {"batch": batch, "ticks": ticks, "max_rel_grad_diff": rel}

@@ -604,7 +604,8 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     1,024 robots in float32) and a second kernel runs the ticks backwards, recomputing each from
     its carry and differentiating it with ``jax.vjp`` on the robots' rows. The summary's maxima
     and minima have the subgradients ``jnp.maximum``/``minimum`` give; counts and ``failed``
-    have none. Forward-only calls store nothing.
+    have none. Forward-only calls store nothing. Forward mode (``jax.jvp``, ``jacfwd``) is not
+    available (a custom VJP has no JVP rule): use ``rollout.rollout`` for it.
     """
     config = ctl.ControllerConfig() if config is None else config
     if integrator not in INTEGRATORS:
