@@ -241,16 +241,21 @@ def _assert_lowers_to_triton(fn, args):
     return len(calls)
 
 
+def _lowering_case(dtype):
+    """(reference, params, gains, theta0, per-robot plants) of 300 robots for the lowering
+    tests."""
+    ref = reference(0.02, dtype)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
+    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
+                                    perturbed_plants(np.random.default_rng(4), 300))
+    return ref, VIRTUAL.astype(dtype), gains, ref[0][0] + jnp.zeros((300, 2), dtype), plants
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_kernel_lowers_to_triton_for_cuda(dtype):
     """Every primitive in the kernel has a Triton lowering rule, and the whole kernel lowers
     to Triton IR for CUDA (no GPU needed); both integrators, filter and delay on."""
-    ref = reference(0.02, dtype)
-    p = VIRTUAL.astype(dtype)
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
-    theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
-    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
-                                    perturbed_plants(np.random.default_rng(4), 300))
+    ref, p, gains, theta0, plants = _lowering_case(dtype)
     for integrator, substeps, cfg in (
             ("euler", 1, ctl.ControllerConfig()),
             ("rk4", 2, ctl.ControllerConfig(velocity_cutoff_hz=50.0, delay_ticks=1))):
@@ -273,12 +278,7 @@ def test_kernel_lowers_to_triton_for_cuda(dtype):
 def test_gradient_kernels_lower_to_triton_for_cuda(dtype):
     """The reverse pass (saving forward kernel + backward kernel) lowers to Triton too, for
     shared gains, per-robot plants and a traced initial state; RK4, filter and delay on."""
-    ref = reference(0.02, dtype)
-    p = VIRTUAL.astype(dtype)
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
-    theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
-    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
-                                    perturbed_plants(np.random.default_rng(4), 300))
+    ref, p, gains, theta0, plants = _lowering_case(dtype)
     cfg = ctl.ControllerConfig(velocity_cutoff_hz=50.0, delay_ticks=1)
 
     def loss(g, theta0, plant):
