@@ -84,6 +84,10 @@ def test_malformed_json_is_refused(tmp_path):
         fb.load_params(_write(tmp_path, '{"schema": "fivebar-params/1", '))
     with pytest.raises(ParamsError, match="no such file"):
         fb.load_params(tmp_path / "missing.json")
+    binary = tmp_path / "binary.json"
+    binary.write_bytes(b'{"schema": "\xff\xfe\xfa"}')
+    with pytest.raises(ParamsError, match="not UTF-8"):
+        fb.load_params(binary)
 
 
 def test_save_refuses_invalid_params_and_writes_nothing(tmp_path):
