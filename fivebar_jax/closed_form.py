@@ -12,6 +12,8 @@ cross(e_j, e_i) and cos(t_i - t_j) = dot(e_j, e_i); lengths = (L1, L2, L3, L4, L
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -115,56 +117,106 @@ def singularity(e2, e3, e4, e5):
     return t1, xp.abs(cross(e4, e3))
 
 
-def dynamics_terms(p, e2, e5, w2, w5):
-    """(m00, m01, m11, cw2, cw5, g2, g5): M (armature included), C w and g of the actuated
-    coordinates, from the actuated link directions e2, e5 and rates w2, w5.
+class LumpedDynamics(NamedTuple):
+    """The configuration-independent constants of M, C w and g (``lumped_dynamics``): one robot's
+    params folded into the few combinations the dynamics depend on, so that a control tick
+    evaluates only the configuration-dependent part.
 
-    Body k (links 2, 3, 4, 5 and the payload point mass at P) has centre-of-mass velocity
-    col0_k w2 + col1_k w5, angular rate j0_k w2 + j1_k w5, and velocity-product
-    accelerations a_k (linear) and aw_k (angular); then (eqs. 47-49 of the paper, re-derived)
-    M_ij = sum m_k col_i . col_j + I_k j_i j_j,  C w_i = sum m_k col_i . a_k + I_k j_i aw_k,
-    g_i = -sum m_k col_i . g_vec.
+    d2, d5 [kg m^2]: constant diagonal of M (links 2 and 5, the masses carried at their tips,
+    armature); a3, a4 [kg m^2]: inertia of links 3 and 4 (payload included) about their
+    proximal joints; kd3, kx3, kd4, kx4 [kg m^2]: the coupling of link 3 with link 2 and of
+    link 4 with link 5; gamma2..gamma5 [N m, (x, y) tuples]: the gravity moment of the bodies
+    moving with each link.
     """
-    lengths = tuple(p.lengths[i] for i in range(5))
-    _, l2, l3, _, l5 = lengths
-    r, m, inertia = p.com_distance, p.mass, p.inertia
-    e3, e4 = directions(lengths, p.assembly_mode, e2, e5)
-    beta = [p.com_angle[i] for i in range(4)]  # link by link: the fused kernel has no vectors
+
+    lengths: tuple
+    sigma: Any
+    d2: Any
+    d5: Any
+    a3: Any
+    a4: Any
+    kd3: Any
+    kx3: Any
+    kd4: Any
+    kx4: Any
+    gamma2: tuple
+    gamma3: tuple
+    gamma4: tuple
+    gamma5: tuple
+
+
+def lumped_dynamics(p) -> LumpedDynamics:
+    """``LumpedDynamics`` of a ``FiveBarParams``.
+
+    With the centre-of-mass velocities of links 2..5 r2 w2 perp(c2), L2 w2 perp(e2) +
+    r3 w3 perp(c3), L5 w5 perp(e5) + r4 w4 perp(c4), r5 w5 perp(c5) and of the payload
+    L2 w2 perp(e2) + L3 w3 perp(e3) (r_k: com_distance of link k, c_k: e_k rotated by its
+    com_angle), the kinetic energy is
+    2 T = d2 w2^2 + d5 w5^2 + a3 w3^2 + a4 w4^2 + 2 p3 w2 w3 + 2 p4 w5 w4 with
+    p3 = kd3 cos(t3 - t2) - kx3 sin(t3 - t2) and p4 = kd4 cos(t4 - t5) - kx4 sin(t4 - t5), and
+    the potential energy is -(gamma2 . e2 + gamma3 . e3 + gamma4 . e4 + gamma5 . e5)
+    (``dynamics_terms`` gives M, C w and g from these)."""
+    l1, l2, l3, l4, l5 = (p.lengths[i] for i in range(5))
+    m, inertia, r = ([x[i] for i in range(4)] for x in (p.mass, p.inertia, p.com_distance))
+    beta = [p.com_angle[i] for i in range(4)]  # one by one: the fused kernel has no vectors
+    mp, arm = p.payload_mass, p.actuators.armature
     xp = array_namespace(beta[0])
-    c2, c3, c4, c5 = (rotate(e, xp.cos(b), xp.sin(b)) for e, b in zip((e2, e3, e4, e5), beta))
-    j00, j01, j10, j11 = passive_jacobian(lengths, e2, e3, e4, e5)
+    cb, sb = [xp.cos(b) for b in beta], [xp.sin(b) for b in beta]
+    gp = (p.gravity[1], -p.gravity[0])  # perp(g) rotated back: m r perp(c) . g = m r c . gp
+
+    def gamma(k, mass_at_tip, tip_length):
+        """m_k r_k (gp rotated by -beta_k) + mass_at_tip * tip_length * gp."""
+        scale_k = m[k] * r[k]
+        return (scale_k * (gp[0] * cb[k] + gp[1] * sb[k]) + mass_at_tip * tip_length * gp[0],
+                scale_k * (gp[1] * cb[k] - gp[0] * sb[k]) + mass_at_tip * tip_length * gp[1])
+
+    return LumpedDynamics(
+        lengths=(l1, l2, l3, l4, l5), sigma=p.assembly_mode,
+        d2=m[0] * r[0] ** 2 + inertia[0] + (m[1] + mp) * l2 ** 2 + arm[0],
+        d5=m[3] * r[3] ** 2 + inertia[3] + m[2] * l5 ** 2 + arm[1],
+        a3=m[1] * r[1] ** 2 + inertia[1] + mp * l3 ** 2,
+        a4=m[2] * r[2] ** 2 + inertia[2],
+        kd3=m[1] * l2 * r[1] * cb[1] + mp * l2 * l3, kx3=m[1] * l2 * r[1] * sb[1],
+        kd4=m[2] * l5 * r[2] * cb[2], kx4=m[2] * l5 * r[2] * sb[2],
+        gamma2=gamma(0, m[1] + mp, l2), gamma3=gamma(1, mp, l3), gamma4=gamma(2, 0.0, 0.0),
+        gamma5=gamma(3, m[2], l5))
+
+
+def dynamics_terms(k: LumpedDynamics, e2, e5, w2, w5):
+    """(m00, m01, m11, cw2, cw5, g2, g5): M (armature included), C w and g of the actuated
+    coordinates, from the lumped constants k (``lumped_dynamics``), the actuated link
+    directions e2, e5 and rates w2, w5.
+
+    With the passive rates (w3, w4) = Jp (w2, w5), the passive velocity-product accelerations
+    (b3, b4) (``passive_bias``), p3, p4 of ``lumped_dynamics`` and their quadrature parts
+    q3 = kd3 sin(t3 - t2) + kx3 cos(t3 - t2), q4 = kd4 sin(t4 - t5) + kx4 cos(t4 - t5)
+    (eqs. 47-49 of the paper summed body by body, re-derived):
+    M = diag(d2, d5) + a3 j3 j3^T + a4 j4 j4^T + p3 (u2 j3^T + j3 u2^T) + p4 (u5 j4^T + j4 u5^T)
+    with j3 = (Jp00, Jp01), j4 = (Jp10, Jp11), u2 = (1, 0), u5 = (0, 1);
+    C w = u2 (p3 b3 - q3 w3^2) + u5 (p4 b4 - q4 w4^2) + j3 (q3 w2^2 + a3 b3)
+          + j4 (q4 w5^2 + a4 b4);
+    g = -(u2 gamma2 . e2 + u5 gamma5 . e5 + j3 gamma3 . e3 + j4 gamma4 . e4).
+    """
+    e3, e4 = directions(k.lengths, k.sigma, e2, e5)
+    j00, j01, j10, j11 = passive_jacobian(k.lengths, e2, e3, e4, e5)
     w3 = j00 * w2 + j01 * w5
     w4 = j10 * w2 + j11 * w5
-    b3, b4 = passive_bias(lengths, e2, e3, e4, e5, w2, w3, w4, w5)
-    n2, n3, n5, nc3, nc4 = perp(e2), perp(e3), perp(e5), perp(c3), perp(c4)
-    zero = (0.0, 0.0)
-    bodies = (  # (mass, inertia, col0, col1, (j0, j1), a, aw)
-        (m[0], inertia[0], scale(r[0], perp(c2)), zero, (1.0, 0.0),
-         scale(-r[0] * w2**2, c2), 0.0),
-        (m[1], inertia[1], add(scale(l2, n2), scale(r[1] * j00, nc3)), scale(r[1] * j01, nc3),
-         (j00, j01), add(scale(-l2 * w2**2, e2), scale(r[1] * b3, nc3), scale(-r[1] * w3**2, c3)),
-         b3),
-        (m[2], inertia[2], scale(r[2] * j10, nc4), add(scale(l5, n5), scale(r[2] * j11, nc4)),
-         (j10, j11), add(scale(-l5 * w5**2, e5), scale(r[2] * b4, nc4), scale(-r[2] * w4**2, c4)),
-         b4),
-        (m[3], inertia[3], zero, scale(r[3], perp(c5)), (0.0, 1.0),
-         scale(-r[3] * w5**2, c5), 0.0),
-        (p.payload_mass, 0.0, add(scale(l2, n2), scale(l3 * j00, n3)), scale(l3 * j01, n3),
-         (0.0, 0.0), add(scale(-l2 * w2**2, e2), scale(l3 * b3, n3), scale(-l3 * w3**2, e3)),
-         0.0),
-    )
-    gvec = (p.gravity[0], p.gravity[1])
-    m00 = m01 = m11 = cw2 = cw5 = g2 = g5 = 0.0
-    for mk, ik, k0, k1, (q0, q1), ak, awk in bodies:
-        m00 = m00 + mk * dot(k0, k0) + ik * q0 * q0
-        m01 = m01 + mk * dot(k0, k1) + ik * q0 * q1
-        m11 = m11 + mk * dot(k1, k1) + ik * q1 * q1
-        cw2 = cw2 + mk * dot(k0, ak) + ik * q0 * awk
-        cw5 = cw5 + mk * dot(k1, ak) + ik * q1 * awk
-        g2 = g2 - mk * dot(k0, gvec)
-        g5 = g5 - mk * dot(k1, gvec)
-    arm = p.actuators.armature
-    return m00 + arm[0], m01, m11 + arm[1], cw2, cw5, g2, g5
+    b3, b4 = passive_bias(k.lengths, e2, e3, e4, e5, w2, w3, w4, w5)
+    d23, x23 = dot(e2, e3), cross(e2, e3)
+    d54, x54 = dot(e5, e4), cross(e5, e4)
+    p3, q3 = k.kd3 * d23 - k.kx3 * x23, k.kd3 * x23 + k.kx3 * d23
+    p4, q4 = k.kd4 * d54 - k.kx4 * x54, k.kd4 * x54 + k.kx4 * d54
+    m00 = k.d2 + j00 * (2.0 * p3 + k.a3 * j00) + k.a4 * j10 * j10
+    m01 = p3 * j01 + k.a3 * j00 * j01 + p4 * j10 + k.a4 * j10 * j11
+    m11 = k.d5 + j11 * (2.0 * p4 + k.a4 * j11) + k.a3 * j01 * j01
+    f3 = q3 * w2 * w2 + k.a3 * b3
+    f4 = q4 * w5 * w5 + k.a4 * b4
+    cw2 = p3 * b3 - q3 * w3 * w3 + j00 * f3 + j10 * f4
+    cw5 = p4 * b4 - q4 * w4 * w4 + j01 * f3 + j11 * f4
+    g3, g4 = dot(k.gamma3, e3), dot(k.gamma4, e4)
+    g2 = -(dot(k.gamma2, e2) + j00 * g3 + j10 * g4)
+    g5 = -(dot(k.gamma5, e5) + j01 * g3 + j11 * g4)
+    return m00, m01, m11, cw2, cw5, g2, g5
 
 
 def solve2(m00, m01, m11, b0, b1):

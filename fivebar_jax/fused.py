@@ -9,8 +9,8 @@ keeps the plant state, the controller state and the summary accumulators of each
 registers and runs all T ticks in one loop (``scf.for``); or as a plain XLA loop over the ticks
 (any backend; the CPU path). The tick is the same as ``rollout`` with
 ``AnalyticPlant(plant_params, integrator, substeps)`` and ``control.controller_step``: the
-dynamics are ``closed_form.dynamics_terms`` / ``solve2`` and ``actuators.friction_torque``
-evaluated on per-joint components, the controller's steps 2-4 are
+dynamics are ``closed_form.dynamics_terms`` (of ``closed_form.lumped_dynamics``, computed once
+per kernel) / ``solve2`` and ``actuators.friction_torque`` evaluated on per-joint components, the controller's steps 2-4 are
 ``control.estimate_and_integrate`` and ``control.commanded_acceleration``, the integrators are
 ``plants.analytic``'s. Only the rounding of the encoder is written here (Triton has no
 round-to-nearest-even; ``round_half_even`` is bit-identical to ``jnp.round``).
@@ -241,18 +241,19 @@ def _closed_loop(values, s: _Statics):
     array (per-joint pairs as _Joints)."""
     dtype, config = s.dtype, s.config
     plant, model = values["plant"], values["model"]
-    plant_k, model_k = _kernel_params(plant), _kernel_params(model)
+    # the params' constant combinations, computed once per kernel (outside the tick loop)
+    plant_dyn = cf.lumped_dynamics(_kernel_params(plant))
+    model_dyn = cf.lumped_dynamics(_kernel_params(model))
     plant_act = [_joint(plant.actuators, j) for j in (0, 1)]
     model_act = [_joint(model.actuators, j) for j in (0, 1)]
     g = values["gains"]
     gains = [ctl.Gains(kp=g.kp[j], kv=g.kv[j], ki=g.ki[j]) for j in (0, 1)]
     resolution, limit = values["resolution"], model.actuators.torque_limit
-    plant_lengths = tuple(plant.lengths)
 
     def accel(th: _Joints, w: _Joints, tau: _Joints) -> _Joints:
         """forward_dynamics of the plant, per component."""
         e2, e5 = _unit_vectors(th)
-        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(plant_k, e2, e5, w.j2, w.j5)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(plant_dyn, e2, e5, w.j2, w.j5)
         rhs2 = tau.j2 - cw2 - g2 - friction_torque(plant_act[0], w.j2)
         rhs5 = tau.j5 - cw5 - g5 - friction_torque(plant_act[1], w.j5)
         return _Joints(*cf.solve2(m00, m01, m11, rhs2, rhs5))
@@ -260,7 +261,7 @@ def _closed_loop(values, s: _Statics):
     def inverse(th: _Joints, w: _Joints, alpha: _Joints) -> _Joints:
         """inverse_dynamics of the controller's model, per component."""
         e2, e5 = _unit_vectors(th)
-        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(model_k, e2, e5, w.j2, w.j5)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(model_dyn, e2, e5, w.j2, w.j5)
         return _Joints(m00 * alpha.j2 + m01 * alpha.j5 + cw2 + g2
                        + friction_torque(model_act[0], w.j2),
                        m01 * alpha.j2 + m11 * alpha.j5 + cw5 + g5
@@ -302,7 +303,7 @@ def _closed_loop(values, s: _Statics):
         min1, min2 = acc["min_type1"], acc["min_type2"]
         if s.singularity_check:
             e2, e5 = _unit_vectors(th)
-            e3, e4 = cf.directions(plant_lengths, plant.assembly_mode, e2, e5)
+            e3, e4 = cf.directions(plant_dyn.lengths, plant_dyn.sigma, e2, e5)
             type1, type2 = cf.singularity(e2, e3, e4, e5)
             min1, min2 = jnp.minimum(min1, type1), jnp.minimum(min2, type2)
         bad = (~(jnp.isfinite(th.j2) & jnp.isfinite(th.j5))

@@ -16,9 +16,11 @@ PAPER = fb.FiveBarParams.paper()
 
 
 def rich_params():
-    """Paper robot with armature, payload and off-axis centres of mass (exercises every term)."""
+    """Paper robot with armature, payload, off-axis centres of mass and a tilted base (gravity
+    not along -y): exercises every term."""
     p = fb.FiveBarParams.virtual_robot()
-    return p.replace(com_angle=jnp.array([0.1, -0.2, 0.15, -0.05]), payload_mass=jnp.array(0.3))
+    return p.replace(com_angle=jnp.array([0.1, -0.2, 0.15, -0.05]), payload_mass=jnp.array(0.3),
+                     gravity=jnp.array([0.9, -9.76]))
 
 
 def random_states(p, n=300, seed=0):
