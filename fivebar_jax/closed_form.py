@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -22,6 +23,25 @@ def array_namespace(x):
     """The array namespace of x: NumPy for NumPy inputs (the benchmarks' NumPy peer runs these
     same formulas), jax.numpy otherwise."""
     return np if isinstance(x, (np.ndarray, np.generic, float, int)) else jnp
+
+
+@jax.custom_jvp
+def _reciprocal(y):
+    return 1.0 / y
+
+
+@_reciprocal.defjvp
+def _reciprocal_jvp(primals, tangents):
+    (y,), (dy,) = primals, tangents
+    r = 1.0 / y
+    return r, -(r * r) * dy
+
+
+def reciprocal(y):
+    """1 / y. Its derivative -dy / y^2 is formed from the result as -r^2 dy: reverse mode then
+    multiplies instead of dividing again (a float32 division costs about ten multiplications on
+    a GPU, and the fused reverse pass runs this per tick)."""
+    return 1.0 / y if array_namespace(y) is np else _reciprocal(y)
 
 
 def dot(a, b):
@@ -62,7 +82,7 @@ def directions(lengths, sigma, e2, e5):
     # multiplications by reciprocals of parameters: XLA hoists those out of the time loop
     a = (l4 * l4 - l3 * l3 + r2) * (0.5 / l4)
     h = sigma * array_namespace(r2).sqrt(r2 - a * a)
-    inv_r2 = 1.0 / r2
+    inv_r2 = reciprocal(r2)
     e4 = ((a * dc[0] - h * dc[1]) * inv_r2, (a * dc[1] + h * dc[0]) * inv_r2)
     inv_l3 = 1.0 / l3
     e3 = ((d[0] + l4 * e4[0] - c[0]) * inv_l3, (d[1] + l4 * e4[1] - c[1]) * inv_l3)
@@ -81,7 +101,7 @@ def passive_jacobian(lengths, e2, e3, e4, e5):
 
 def _passive_scales(lengths, e3, e4):
     """1 / (L3 sin(t3 - t4)) and 1 / (L4 sin(t3 - t4)), with a single division."""
-    inv_s34 = 1.0 / cross(e4, e3)
+    inv_s34 = reciprocal(cross(e4, e3))
     return inv_s34 * (1.0 / lengths[2]), inv_s34 * (1.0 / lengths[3])
 
 
@@ -221,5 +241,5 @@ def dynamics_terms(k: LumpedDynamics, e2, e5, w2, w5):
 
 def solve2(m00, m01, m11, b0, b1):
     """Solve the symmetric 2x2 system [[m00, m01], [m01, m11]] x = b in closed form."""
-    inv_det = 1.0 / (m00 * m11 - m01 * m01)
+    inv_det = reciprocal(m00 * m11 - m01 * m01)
     return (m11 * b0 - m01 * b1) * inv_det, (m00 * b1 - m01 * b0) * inv_det

@@ -181,9 +181,16 @@ def commanded_acceleration(gains: Gains, e, e_dot, int_e, alpha_ref):
     return alpha_ref + gains.kp * e + gains.kv * e_dot + gains.ki * int_e
 
 
+def clamp(x, lo, hi):
+    """x limited to [lo, hi], element-wise: the values of ``jnp.clip``, but by selects, so its
+    derivative is 1 inside the bounds, 0 outside and 1 at a bound (``jnp.clip``'s max/min split
+    a tie between both sides, which in reverse mode costs a division per bound and tick)."""
+    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+
+
 def saturate(model: FiveBarParams, tau):
     lim = model.actuators.torque_limit
-    return jnp.clip(tau, -lim, lim)
+    return clamp(tau, -lim, lim)
 
 
 def estimate_and_integrate(config: ControllerConfig, state: ControllerState, theta_measured,
@@ -194,13 +201,13 @@ def estimate_and_integrate(config: ControllerConfig, state: ControllerState, the
     joint's components (the fused kernel in ``fused`` calls it per joint)."""
     dt = config.dt
     a = config.filter_coefficient
-    omega_raw = (theta_measured - state.theta_prev) / dt
+    omega_raw = (theta_measured - state.theta_prev) * (1.0 / dt)  # a multiply, in reverse too
     omega = omega_raw if a == 0.0 else a * state.omega + (1.0 - a) * omega_raw
     e = theta_ref - theta_measured
     wound = (state.tau_cmd_prev != state.tau_sat_prev) & (state.tau_cmd_prev * e > 0)
     int_e = jnp.where(wound, state.int_e,
-                      jnp.clip(state.int_e + e * dt, -config.integral_limit,
-                               config.integral_limit))
+                      clamp(state.int_e + e * dt, -config.integral_limit,
+                            config.integral_limit))
     return omega, e, int_e
 
 

@@ -19,6 +19,7 @@ Reverse mode has its own rule (``_summary_rows``): the forward kernel also store
 carry, and a second kernel of the same form runs the ticks backwards, recomputing each tick from
 its stored carry and differentiating it with ``jax.vjp`` on the (BLOCK,) rows, so the gradient
 runs as fused as the rollout (Pallas on the GPU too) and needs no reductions inside the loop.
+Only the summary rows the loss uses are differentiated (and only what computes them).
 
 Inside the kernel every per-robot quantity is a (BLOCK,) array and every quantity shared by the
 batch a scalar, so the kernel uses only element-wise primitives, scalar and contiguous row
@@ -52,7 +53,7 @@ TRITON_PRIMITIVES = (
     "get", "swap", "scan", "jit", "add", "sub", "mul", "div", "neg", "integer_pow", "max",
     "min", "abs", "sqrt", "sin", "cos", "exp", "tanh", "floor", "eq", "ne", "gt", "lt", "ge",
     "le", "and", "or", "not", "select_n", "is_finite", "convert_element_type", "broadcast_in_dim",
-    "stop_gradient", "add_any",
+    "stop_gradient", "add_any", "custom_jvp_call",
 )
 
 # Rows of the kernel's output, one (B,) array each.
@@ -292,7 +293,7 @@ def _closed_loop(values, s: _Statics):
         omega, int_e = _Joints(*omega), _Joints(*int_e)
         tau_cmd = inverse(th_m, omega, _Joints(*alpha))
         if config.saturate:
-            tau_sat = _Joints(*(jnp.clip(tau_cmd[j], -limit[j], limit[j]) for j in (0, 1)))
+            tau_sat = _Joints(*(ctl.clamp(tau_cmd[j], -limit[j], limit[j]) for j in (0, 1)))
         else:
             tau_sat = tau_cmd
         tau_app = cs.tau_sat_prev if config.delay_ticks == 1 else tau_sat
@@ -400,12 +401,21 @@ def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
         out_ref[k, :] = acc[name]
 
 
-def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed):
-    """Reverse pass: from the stored carries (T, K, BLOCK) and the summary rows' cotangents
-    (len(_SUMMARY_ROWS), BLOCK), the cotangent of each ``perturbed`` input, (kind, index) of a
-    shared or row slot, per robot: (len(perturbed), BLOCK). Each tick is recomputed from its
-    stored carry and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
-    scalars are differentiated as rows, so no reductions run inside the loop)."""
+def _live(carry, live):
+    """The carry with only the ``live`` summary rows."""
+    state, cs, acc = carry
+    return state, cs, {name: acc[name] for name in live}
+
+
+def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
+    """Reverse pass: from the stored carries (T, K, BLOCK) and the cotangents of the ``live``
+    summary rows (len(live), BLOCK), the cotangent of each ``perturbed`` input, (kind, index)
+    of a shared or row slot, per robot: (len(perturbed), BLOCK). Each tick is recomputed from
+    its stored carry and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
+    scalars are differentiated as rows, so no reductions run inside the loop). A summary row
+    feeds only itself (and the underivable ``failed``), so rows whose cotangent is zero are left
+    out of the differentiated tick, and with them what computes only them (e.g. the
+    singularity measures when the loss has no min_type)."""
     shared_ref, rows_ref, (ref_ref, carries_ref, ct_ref, grad_ref) = _split_refs(
         refs, has_shared, has_rows)
     base = _values(s, shared_ref, rows_ref)
@@ -423,20 +433,24 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed):
     carry0, _ = closed_loop(primals)
     state0, cs0, _ = carry0
     zeros = functools.partial(jax.tree_util.tree_map, jnp.zeros_like)
-    ct_final = (zeros(state0), zeros(cs0),
-                {name: ct_ref[k, :] for k, name in enumerate(_SUMMARY_ROWS)})
+    ct_final = (zeros(state0), zeros(cs0), {name: ct_ref[k, :] for k, name in enumerate(live)})
 
     def body(i, carry):
         ct, grad = carry
         t = np.int32(s.ticks - 1) - i
-        stored = _restored([carries_ref[t, k, :] for k in range(_N_STORED)], carry0)
+        state, cs, acc = _restored([carries_ref[t, k, :] for k in range(_N_STORED)], carry0)
         reference_t = _reference_at(ref_ref, t)
-        _, vjp = jax.vjp(lambda c, pv: closed_loop(pv)[1](reference_t, c), stored, primals)
-        ct, d = vjp(ct)
-        return ct, [a + b for a, b in zip(grad, d)]
+
+        def live_tick(state, cs, live_acc, pv):
+            state, cs, acc_out = closed_loop(pv)[1](reference_t, (state, cs, {**acc, **live_acc}))
+            return state, cs, {name: acc_out[name] for name in live}
+
+        _, vjp = jax.vjp(live_tick, state, cs, {name: acc[name] for name in live}, primals)
+        *ct, d = vjp(tuple(ct))
+        return tuple(ct), [a + b for a, b in zip(grad, d)]
 
     (ct0, grad), _ = _loop(body, (ct_final, [jnp.zeros_like(p) for p in primals]), s.ticks)
-    _, vjp0 = jax.vjp(lambda pv: closed_loop(pv)[0], primals)
+    _, vjp0 = jax.vjp(lambda pv: _live(closed_loop(pv)[0], live), primals)
     (d,) = vjp0(ct0)
     for k, (a, b) in enumerate(zip(grad, d)):
         grad_ref[k, :] = a + b
@@ -522,27 +536,32 @@ class _Program:
         leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, _N_STORED)] if save else [])
         return self._run(functools.partial(_forward_kernel, save=save), inputs, specs, leads)
 
-    def backward(self, shared, rows, ref6, carries, ct_out, perturbed):
-        """Per-robot cotangents (len(perturbed), n) of the perturbed slots from the summary
-        rows' cotangents ct_out (len(_SUMMARY_ROWS), n)."""
+    def backward(self, shared, rows, ref6, carries, ct_live, live, perturbed):
+        """Per-robot cotangents (len(perturbed), n) of the perturbed slots from the cotangents
+        ct_live (len(live), n) of the summary rows named ``live`` (the others' are zero)."""
         inputs, specs = self._inputs(shared, rows, ref6)
-        inputs += [carries, jnp.pad(ct_out, ((0, 0), (0, self.n_pad - self.n)))]
-        specs += [self._spec((self.s.ticks, _N_STORED)), self._spec((len(_SUMMARY_ROWS),))]
-        (grad,) = self._run(functools.partial(_backward_kernel, perturbed=tuple(perturbed)),
-                            inputs, specs, [(len(perturbed),)])
+        inputs += [carries, jnp.pad(ct_live, ((0, 0), (0, self.n_pad - self.n)))]
+        specs += [self._spec((self.s.ticks, _N_STORED)), self._spec((len(live),))]
+        kernel = functools.partial(_backward_kernel, perturbed=tuple(perturbed),
+                                   live=tuple(live))
+        (grad,) = self._run(kernel, inputs, specs, [(len(perturbed),)])
         return grad[:, :self.n]
 
 
 def _summary_rows(program: _Program, shared, rows, ref6):
-    """Summary rows (len(_SUMMARY_ROWS), n) of the closed loop, with a reverse-mode rule: the
-    forward pass also stores every tick's carry, the reverse pass (``_backward_kernel``) runs
-    the ticks backwards, recomputing each from its carry. Cotangents are computed only for the
-    inputs being differentiated (symbolic zeros tell which)."""
+    """The summary rows of the closed loop, a tuple of (n,) arrays in ``_SUMMARY_ROWS``' order,
+    with a reverse-mode rule: the forward pass also stores every tick's carry, the reverse pass
+    (``_backward_kernel``) runs the ticks backwards, recomputing each from its carry. Symbolic
+    zeros tell which inputs are differentiated (only their cotangents are computed) and which
+    rows the loss uses (only those are differentiated)."""
     n = program.n
+
+    def split(out):
+        return tuple(out[k, :n] for k in range(len(_SUMMARY_ROWS)))
 
     @jax.custom_vjp
     def run(shared, rows, ref6):
-        return program.forward(shared, rows, ref6)[0][:, :n]
+        return split(program.forward(shared, rows, ref6)[0])
 
     def fwd(shared, rows, ref6):
         if ref6.perturbed:
@@ -552,15 +571,20 @@ def _summary_rows(program: _Program, shared, rows, ref6):
         out, carries = program.forward(shared_v, rows_v, ref6.value, save=True)
         marks = ([() if x.perturbed else None for x in shared],
                  [() if x.perturbed else None for x in rows])
-        return out[:, :n], (shared_v, rows_v, ref6.value, carries, marks)
+        return split(out), (shared_v, rows_v, ref6.value, carries, marks)
 
     def bwd(res, ct_out):
         shared_v, rows_v, ref6_v, carries, (shared_marks, row_marks) = res
         perturbed = ([("shared", i) for i, m in enumerate(shared_marks) if m is not None]
                      + [("row", i) for i, m in enumerate(row_marks) if m is not None])
+        # "failed" has no derivative (a flag); a symbolic zero is a row the loss does not use
+        live = [name for name, ct in zip(_SUMMARY_ROWS, ct_out) if name != "failed"
+                and not isinstance(ct, jax.custom_derivatives.SymbolicZero)]
         ct_shared, ct_rows = [None] * len(shared_v), [None] * len(rows_v)
-        if perturbed and not isinstance(ct_out, jax.custom_derivatives.SymbolicZero):
-            grad = program.backward(shared_v, rows_v, ref6_v, carries, ct_out, perturbed)
+        if perturbed and live:
+            ct_live = jnp.stack([ct_out[_SUMMARY_ROWS.index(name)] for name in live])
+            grad = program.backward(shared_v, rows_v, ref6_v, carries, ct_live, live,
+                                    perturbed)
             for k, (kind, i) in enumerate(perturbed):
                 if kind == "shared":
                     ct_shared[i] = jnp.sum(grad[k])

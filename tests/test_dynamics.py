@@ -150,6 +150,19 @@ def test_inverse_dynamics_includes_friction_of_params():
     np.testing.assert_allclose(diff, friction_torque(p.actuators, w), rtol=1e-12)
 
 
+def test_reciprocal_has_the_derivatives_of_one_over_y():
+    from fivebar_jax import closed_form as cf
+    y = jnp.asarray(np.random.default_rng(2).uniform(0.2, 3.0, 50) * np.repeat([1, -1], 25))
+    dy = jnp.asarray(np.random.default_rng(3).normal(size=50))
+    want = jax.jvp(lambda v: 1.0 / v, (y,), (dy,))
+    got = jax.jvp(cf.reciprocal, (y,), (dy,))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-15)
+    np.testing.assert_allclose(jax.grad(lambda v: jnp.sum(cf.reciprocal(v) ** 3))(y),
+                               jax.grad(lambda v: jnp.sum((1.0 / v) ** 3))(y), rtol=1e-14)
+    assert isinstance(cf.reciprocal(np.asarray([2.0])), np.ndarray)  # NumPy stays NumPy
+
+
 def test_float32_dynamics():
     p32 = rich_params().astype(jnp.float32)
     th, w, a = random_states(rich_params(), n=50)

@@ -395,6 +395,37 @@ def test_gradient_of_per_robot_inputs_and_maxima(implementation):
                                    err_msg=name)
 
 
+def test_gradient_of_a_loss_on_one_row_only():
+    """The reverse pass differentiates only the summary rows the loss uses (the others' zero
+    cotangents are symbolic): a loss on the peak torque alone still equals autodiff of
+    ``rollout``, and one on the (underivable) saturation counts gives zeros."""
+    n = 2
+    ref = reference(0.06)
+    cfg = ctl.ControllerConfig()
+    theta0 = ref[0][0] + jnp.asarray([[1e-3, -2e-3], [-1e-3, 1e-3]])
+    g0 = ctl.Gains.paper_hardware()
+
+    def fused(g, model=VIRTUAL):
+        return fused_summary_rollout(VIRTUAL, model, g, ref, cfg, theta0, implementation="xla")
+
+    def batched(g):
+        return batched_rollout(VIRTUAL, VIRTUAL, g, ref, cfg, theta0, jnp.zeros(2), "euler", 1,
+                               True, batch=n)
+
+    got = jax.jit(jax.grad(lambda g: jnp.sum(fused(g).max_tau)))(g0)
+    want = jax.grad(lambda g: jnp.sum(batched(g).max_tau))(g0)
+    for name in ("kp", "kv", "ki"):
+        w = np.asarray(getattr(want, name))
+        assert np.any(np.abs(w) > 0), name
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), w, rtol=1e-8, err_msg=name)
+    tight = VIRTUAL.replace(actuators=VIRTUAL.actuators.replace(
+        torque_limit=jnp.asarray([0.45, 0.45])))
+    assert np.all(np.asarray(fused(g0, tight).saturated_ticks) > 0)
+    counts = jax.jit(jax.grad(lambda g: jnp.sum(fused(g, tight).saturated_ticks)))(g0)
+    for leaf in jax.tree_util.tree_leaves(counts):
+        np.testing.assert_array_equal(np.asarray(leaf), 0.0)
+
+
 def test_gradient_with_respect_to_the_reference_is_refused():
     ref = reference(0.02)
 

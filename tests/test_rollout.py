@@ -258,3 +258,14 @@ def test_quantization_rms_is_the_rounding_error_rms():
     per_joint = np.sqrt(np.mean((reading - theta) ** 2, axis=0))
     np.testing.assert_allclose(per_joint, q / np.sqrt(12.0), rtol=1e-2)
     assert ctl.quantization_rms(model) == pytest.approx(float(np.mean(per_joint)), rel=1e-2)
+
+
+def test_clamp_is_clip_with_a_unit_derivative_inside():
+    x = jnp.asarray([-2.0, -1.0, -0.3, 0.0, 0.7, 1.0, 3.0, jnp.nan])
+    np.testing.assert_array_equal(ctl.clamp(x, -1.0, 1.0), jnp.clip(x, -1.0, 1.0))
+    slope = jax.vmap(jax.grad(lambda v: ctl.clamp(v, -1.0, 1.0)))(x[:-1])
+    np.testing.assert_array_equal(slope, [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
+    # the bound's own derivative where it binds (a saturating torque limit is identified)
+    d_hi = jax.vmap(jax.grad(lambda v, hi: ctl.clamp(v, -hi, hi), argnums=1), (0, None))(
+        x[:-1], 1.0)
+    np.testing.assert_array_equal(d_hi, [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
