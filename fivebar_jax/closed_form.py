@@ -44,6 +44,21 @@ def reciprocal(y):
     return 1.0 / y if array_namespace(y) is np else _reciprocal(y)
 
 
+@jax.custom_jvp
+def unit_vector(t):
+    """e = (cos t, sin t). Its derivative (-sin t, cos t) dt reuses the two values, so reverse
+    mode evaluates no sine or cosine beyond the forward's (whether a GPU compiler would merge
+    the repeated ones is not ours to rely on)."""
+    return jnp.cos(t), jnp.sin(t)
+
+
+@unit_vector.defjvp
+def _unit_vector_jvp(primals, tangents):
+    (t,), (dt,) = primals, tangents
+    c, s = unit_vector(t)
+    return (c, s), (-s * dt, c * dt)
+
+
 def dot(a, b):
     return a[0] * b[0] + a[1] * b[1]
 

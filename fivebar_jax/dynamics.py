@@ -33,8 +33,7 @@ def _e(t):
 
 def _closed_form_terms(p: FiveBarParams, th, w):
     """(M, C w, g) from the hand-derived closed form (``closed_form.dynamics_terms``)."""
-    e2 = (jnp.cos(th[..., 0]), jnp.sin(th[..., 0]))
-    e5 = (jnp.cos(th[..., 1]), jnp.sin(th[..., 1]))
+    e2, e5 = cf.unit_vector(th[..., 0]), cf.unit_vector(th[..., 1])
     m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(cf.lumped_dynamics(p), e2, e5,
                                                         w[..., 0], w[..., 1])
     return (kin._mat2(m00, m01, m01, m11), jnp.stack([cw2, cw5], -1),

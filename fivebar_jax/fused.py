@@ -184,9 +184,7 @@ def _joint(a: ActuatorParams, j: int) -> ActuatorParams:
 
 def _unit_vectors(th: _Joints):
     """(e2, e5) = ((cos theta2, sin theta2), (cos theta5, sin theta5)), as in dynamics.py."""
-    e2 = (jnp.cos(th.j2), jnp.sin(th.j2))
-    e5 = (jnp.cos(th.j5), jnp.sin(th.j5))
-    return e2, e5
+    return cf.unit_vector(th.j2), cf.unit_vector(th.j5)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -435,21 +433,29 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
     zeros = functools.partial(jax.tree_util.tree_map, jnp.zeros_like)
     ct_final = (zeros(state0), zeros(cs0), {name: ct_ref[k, :] for k, name in enumerate(live)})
 
+    def stored_at(t):
+        """Tick t's stored carry rows and reference."""
+        return [carries_ref[t, k, :] for k in range(_N_STORED)], _reference_at(ref_ref, t)
+
     def body(i, carry):
-        ct, grad = carry
+        ct, grad, (rows, reference_t) = carry
         t = np.int32(s.ticks - 1) - i
-        state, cs, acc = _restored([carries_ref[t, k, :] for k in range(_N_STORED)], carry0)
-        reference_t = _reference_at(ref_ref, t)
+        # the next (earlier) tick's loads are issued before this tick's arithmetic, so their
+        # latency can overlap it
+        prefetched = stored_at(jnp.maximum(t - 1, 0))
+        state, cs, acc = _restored(rows, carry0)
 
         def live_tick(state, cs, live_acc, pv):
-            state, cs, acc_out = closed_loop(pv)[1](reference_t, (state, cs, {**acc, **live_acc}))
+            carry = (state, cs, {**acc, **live_acc})
+            state, cs, acc_out = closed_loop(pv)[1](reference_t, carry)
             return state, cs, {name: acc_out[name] for name in live}
 
         _, vjp = jax.vjp(live_tick, state, cs, {name: acc[name] for name in live}, primals)
         *ct, d = vjp(tuple(ct))
-        return tuple(ct), [a + b for a, b in zip(grad, d)]
+        return tuple(ct), [a + b for a, b in zip(grad, d)], prefetched
 
-    (ct0, grad), _ = _loop(body, (ct_final, [jnp.zeros_like(p) for p in primals]), s.ticks)
+    init = (ct_final, [jnp.zeros_like(p) for p in primals], stored_at(np.int32(s.ticks - 1)))
+    (ct0, grad, _), _ = _loop(body, init, s.ticks)
     _, vjp0 = jax.vjp(lambda pv: _live(closed_loop(pv)[0], live), primals)
     (d,) = vjp0(ct0)
     for k, (a, b) in enumerate(zip(grad, d)):
