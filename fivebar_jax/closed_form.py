@@ -67,21 +67,8 @@ def cross(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
-def perp(a):
-    return (-a[1], a[0])
-
-
-def add(*vs):
-    return (sum(v[0] for v in vs), sum(v[1] for v in vs))
-
-
 def scale(k, a):
     return (k * a[0], k * a[1])
-
-
-def rotate(a, c, s):
-    """a rotated by the angle whose cosine and sine are c, s."""
-    return (a[0] * c - a[1] * s, a[0] * s + a[1] * c)
 
 
 def directions(lengths, sigma, e2, e5):
@@ -197,7 +184,7 @@ def lumped_dynamics(p) -> LumpedDynamics:
     mp, arm = p.payload_mass, p.actuators.armature
     xp = array_namespace(beta[0])
     cb, sb = [xp.cos(b) for b in beta], [xp.sin(b) for b in beta]
-    gp = (p.gravity[1], -p.gravity[0])  # perp(g) rotated back: m r perp(c) . g = m r c . gp
+    gp = (p.gravity[1], -p.gravity[0])  # m r perp(c) . g = m r c . gp, perp(a) = (-a_y, a_x)
 
     def gamma(k, mass_at_tip, tip_length):
         """m_k r_k (gp rotated by -beta_k) + mass_at_tip * tip_length * gp."""

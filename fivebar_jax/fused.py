@@ -10,10 +10,11 @@ registers and runs all T ticks in one loop (``scf.for``); or as a plain XLA loop
 (any backend; the CPU path). The tick is the same as ``rollout`` with
 ``AnalyticPlant(plant_params, integrator, substeps)`` and ``control.controller_step``: the
 dynamics are ``closed_form.dynamics_terms`` (of ``closed_form.lumped_dynamics``, computed once
-per kernel) / ``solve2`` and ``actuators.friction_torque`` evaluated on per-joint components, the controller's steps 2-4 are
-``control.estimate_and_integrate`` and ``control.commanded_acceleration``, the integrators are
-``plants.analytic``'s. Only the rounding of the encoder is written here (Triton has no
-round-to-nearest-even; ``round_half_even`` is bit-identical to ``jnp.round``).
+per kernel) / ``solve2`` and ``actuators.friction_torque`` evaluated on per-joint components,
+the controller's steps 2-4 are ``control.estimate_and_integrate`` and
+``control.commanded_acceleration``, the integrators are ``plants.analytic``'s. Only the rounding
+of the encoder is written here (Triton has no round-to-nearest-even; ``round_half_even`` is
+bit-identical to ``jnp.round``).
 
 Reverse mode has its own rule (``_summary_rows``): the forward kernel also stores each tick's
 carry, and a second kernel of the same form runs the ticks backwards, recomputing each tick from
@@ -446,9 +447,7 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
         state, cs, acc = _restored(rows, carry0)
 
         def live_tick(state, cs, live_acc, pv):
-            carry = (state, cs, {**acc, **live_acc})
-            state, cs, acc_out = closed_loop(pv)[1](reference_t, carry)
-            return state, cs, {name: acc_out[name] for name in live}
+            return _live(closed_loop(pv)[1](reference_t, (state, cs, {**acc, **live_acc})), live)
 
         _, vjp = jax.vjp(live_tick, state, cs, {name: acc[name] for name in live}, primals)
         *ct, d = vjp(tuple(ct))

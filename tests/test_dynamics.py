@@ -24,14 +24,11 @@ def rich_params():
 
 
 def random_states(p, n=300, seed=0):
-    rng = np.random.default_rng(seed)
-    xy = jnp.asarray(np.column_stack([rng.uniform(0.0, 0.15, 4 * n), rng.uniform(0.28, 0.42,
-                                                                                   4 * n)]))
-    th = kin.inverse_kinematics(p, xy)
-    s = kin.singularity_measures(p, th)
-    th = th[np.asarray((s.type1 > 0.1) & (s.type2 > 0.1))][:n]
-    assert th.shape[0] == n
-    return th, jnp.asarray(rng.normal(size=(n, 2))), jnp.asarray(rng.normal(size=(n, 2)))
+    """(theta, omega, alpha), each (n, 2): kinematics.sample_states (away from singularities)
+    with unit rates, and N(0, 1) accelerations."""
+    th, w = kin.sample_states(p, n, seed, speed=1.0)
+    alpha = np.random.default_rng(seed + 1).normal(size=(n, 2))
+    return jnp.asarray(th), jnp.asarray(w), jnp.asarray(alpha)
 
 
 def _rel(a, b):

@@ -172,9 +172,10 @@ def run(args) -> int:
     gain_sets = [("paper-hardware", Gains.paper_hardware())]
     gain_sets += [(os.path.basename(g), read_gains_json(g)[0]) for g in args.gains]
     tuned = []
+    inits = {spec: _init_gains(spec) for spec in args.inits}  # bad files fail before tuning
     runs = list(itertools.product(args.inits, args.effort_weights))
     for init_spec, w_eff in progress(runs, desc="sweep: tuning", unit="run"):
-        init = _init_gains(init_spec)
+        init = inits[init_spec]
         problem = base.replace(weights=tu.LossWeights(effort=w_eff))
         gains, rep = tu.tune_gains(plant_p, model_p, problem=problem, init=init,
                                    steps=args.steps, optimizer=args.optimizer,
