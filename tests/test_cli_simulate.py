@@ -40,10 +40,14 @@ def test_simulate_writes_log_plots_and_summary(tmp_path):
     (["--kv", "-1", "10"], "gains.kv: must be > 0"),
     (["--duration", "0"], "--duration must be > 0"),
     (["--plant-params", "BADFILE"], "no such file"),
+    (["--gains", "SCALARGAINS"], "kp must hold 2 values (joint 2, joint 5)"),
 ])
 def test_simulate_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, message):
     out = tmp_path / "sim"
-    argv = [a.replace("BADFILE", str(tmp_path / "nope.json")) for a in argv]
+    scalar_gains = tmp_path / "scalar.json"  # the gains JSON holds 2 values per gain
+    scalar_gains.write_text('{"kp": 100.0, "kv": [500.0, 500.0], "ki": [10.0, 10.0]}')
+    argv = [a.replace("BADFILE", str(tmp_path / "nope.json"))
+            .replace("SCALARGAINS", str(scalar_gains)) for a in argv]
     assert cli.main(["simulate", "--out", str(out), "--duration", "0.2"] + argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and err.startswith("fivebar simulate: error:")

@@ -34,38 +34,6 @@ def add_arguments(p):
                    help="safety monitor: |sin| singularity measure limit (default 0.05)")
 
 
-def _read_gains(path):
-    import json
-
-    import numpy as np
-
-    from fivebar_jax.control import Gains
-
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        d = json.loads(raw)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: malformed JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: the gains JSON must be an object with kp, kv, ki")
-    values = {}
-    for key in ("kp", "kv", "ki"):
-        if key not in d:
-            raise ValueError(f"{path}: missing key {key!r} (need kp, kv, ki)")
-        try:
-            v = np.asarray(d[key], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: {key} must be a list of 2 numbers") from None
-        if v.shape != (2,):
-            raise ValueError(f"{path}: {key} must hold 2 values (joint 2, joint 5), got "
-                             f"{v.tolist()}")
-        values[key] = v
-    return raw, d, Gains(**values)
-
-
 def _config(d: dict, args):
     from fivebar_jax.control import ControllerConfig
 
@@ -82,12 +50,13 @@ def run(args) -> int:
     # the model goes to the robot at full precision, whatever the caller's default dtype
     jax.config.update("jax_enable_x64", True)
 
+    from fivebar_jax.commands.tune import load_gains_and_bytes
     from fivebar_jax.export import gainfile as gfm
     from fivebar_jax.params import load_params_and_bytes
     from fivebar_jax.reporting import write_summary
 
     params, params_bytes = load_params_and_bytes(args.params)
-    gains_bytes, gains_doc, gains = _read_gains(args.gains)
+    gains, gains_doc, gains_bytes = load_gains_and_bytes(args.gains)
     config = _config(gains_doc, args)
     limits = gfm.Limits()
     if args.max_velocity is not None:
