@@ -481,7 +481,7 @@ def test_fuzz_the_loader_for_20_seconds(sanitized_build, tmp_path_factory, recor
             # libFuzzer's RSS limit reads getrusage's peak RSS, which on Linux starts at this
             # (pytest, JAX) process's peak when spawned from it: a per-malloc limit instead
             cmd = [str(d / "fuzz_loader"), "-max_total_time=20", "-max_len=70000",
-                   "-rss_limit_mb=0", "-malloc_limit_mb=512",
+                   "-rss_limit_mb=0", "-malloc_limit_mb=512", f"-artifact_prefix={d}/",
                    f"-dict={SRC / 'fuzz' / 'gainfile.dict'}", "-print_final_stats=1", str(seeds)]
             engine = "libFuzzer"
         except runner.RuntimeBuildError as exc:  # clang without its runtime (libclang-rt-*-dev)
