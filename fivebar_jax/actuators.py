@@ -14,8 +14,8 @@ from fivebar_jax.params import ActuatorParams
 
 def smooth_sign(a: ActuatorParams, w):
     """tanh(omega / coulomb_smoothing): a differentiable sign(omega), (..., 2). Multiplied by
-    the reciprocal (computed once per parameter value), not divided: a division per joint and
-    tick costs about ten multiplications on a GPU, in the reverse pass too."""
+    the reciprocal (a constant, or loop-invariant in a rollout), not divided: a division per
+    joint and tick costs about ten multiplications on a GPU, in the reverse pass too."""
     return array_namespace(w).tanh(w * (1.0 / a.coulomb_smoothing))
 
 

@@ -145,10 +145,10 @@ class LumpedDynamics(NamedTuple):
     evaluates only the configuration-dependent part.
 
     d2, d5 [kg m^2]: constant diagonal of M (links 2 and 5, the masses carried at their tips,
-    armature); a3, a4 [kg m^2]: inertia of links 3 and 4 (payload included) about their
-    proximal joints; kd3, kx3, kd4, kx4 [kg m^2]: the coupling of link 3 with link 2 and of
-    link 4 with link 5; gamma2..gamma5 [N m, (x, y) tuples]: the gravity moment of the bodies
-    moving with each link.
+    armature); a3, a4 [kg m^2]: inertia of link 3 (with the payload at its tip) and of link 4
+    about their proximal joints; kd3, kx3, kd4, kx4 [kg m^2]: the coupling of link 3 with
+    link 2 and of link 4 with link 5; gamma2..gamma5 [N m, (x, y) tuples]: the gravity moment
+    of the bodies moving with each link.
     """
 
     lengths: tuple
@@ -176,8 +176,8 @@ def lumped_dynamics(p) -> LumpedDynamics:
     com_angle), the kinetic energy is
     2 T = d2 w2^2 + d5 w5^2 + a3 w3^2 + a4 w4^2 + 2 p3 w2 w3 + 2 p4 w5 w4 with
     p3 = kd3 cos(t3 - t2) - kx3 sin(t3 - t2) and p4 = kd4 cos(t4 - t5) - kx4 sin(t4 - t5), and
-    the potential energy is -(gamma2 . e2 + gamma3 . e3 + gamma4 . e4 + gamma5 . e5)
-    (``dynamics_terms`` gives M, C w and g from these)."""
+    the potential energy is V = -sum_k cross(gamma_k, e_k) + const, so gamma_k . e_k is
+    -dV/dtheta_k (``dynamics_terms`` gives M, C w and g from these)."""
     l1, l2, l3, l4, l5 = (p.lengths[i] for i in range(5))
     m, inertia, r = ([x[i] for i in range(4)] for x in (p.mass, p.inertia, p.com_distance))
     beta = [p.com_angle[i] for i in range(4)]  # one by one: the fused kernel has no vectors

@@ -193,6 +193,9 @@ def _unit_vectors(th: _Joints):
 
 IMPLEMENTATIONS = ("xla", "pallas", "pallas-interpret")
 
+# Rows without a derivative (counts and the failure flag): the reverse pass leaves them out.
+_COUNT_ROWS = ("saturated2", "saturated5", "failed")
+
 # Carry rows the reverse pass reads back after the plant and controller state: the running
 # maxima and minima (their cotangents depend on their values). The summary's sums and counts
 # feed nothing back into the loop; the reverse pass needs only their cotangents.
@@ -241,7 +244,8 @@ def _closed_loop(values, s: _Statics):
     array (per-joint pairs as _Joints)."""
     dtype, config = s.dtype, s.config
     plant, model = values["plant"], values["model"]
-    # the params' constant combinations, computed once per kernel (outside the tick loop)
+    # the params' constant combinations, outside the tick (the reverse pass recomputes those of
+    # perturbed params in each tick it differentiates)
     plant_dyn = cf.lumped_dynamics(_kernel_params(plant))
     model_dyn = cf.lumped_dynamics(_kernel_params(model))
     plant_act = [_joint(plant.actuators, j) for j in (0, 1)]
@@ -412,9 +416,9 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
     of a shared or row slot, per robot: (len(perturbed), BLOCK). Each tick is recomputed from
     its stored carry and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
     scalars are differentiated as rows, so no reductions run inside the loop). A summary row
-    feeds only itself (and the underivable ``failed``), so rows whose cotangent is zero are left
-    out of the differentiated tick, and with them what computes only them (e.g. the
-    singularity measures when the loss has no min_type)."""
+    feeds only itself (and the underivable ``failed``), so rows whose cotangent is zero and the
+    counts (``_COUNT_ROWS``) are left out of the differentiated tick, and with them what
+    computes only them (e.g. the singularity measures when the loss has no min_type)."""
     shared_ref, rows_ref, (ref_ref, carries_ref, ct_ref, grad_ref) = _split_refs(
         refs, has_shared, has_rows)
     base = _values(s, shared_ref, rows_ref)
@@ -582,8 +586,8 @@ def _summary_rows(program: _Program, shared, rows, ref6):
         shared_v, rows_v, ref6_v, carries, (shared_marks, row_marks) = res
         perturbed = ([("shared", i) for i, m in enumerate(shared_marks) if m is not None]
                      + [("row", i) for i, m in enumerate(row_marks) if m is not None])
-        # "failed" has no derivative (a flag); a symbolic zero is a row the loss does not use
-        live = [name for name, ct in zip(_SUMMARY_ROWS, ct_out) if name != "failed"
+        # a symbolic zero is a row the loss does not use; counts and flags have no derivative
+        live = [name for name, ct in zip(_SUMMARY_ROWS, ct_out) if name not in _COUNT_ROWS
                 and not isinstance(ct, jax.custom_derivatives.SymbolicZero)]
         ct_shared, ct_rows = [None] * len(shared_v), [None] * len(rows_v)
         if perturbed and live:
