@@ -453,7 +453,7 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
         def live_tick(state, cs, live_acc, pv):
             return _live(closed_loop(pv)[1](reference_t, (state, cs, {**acc, **live_acc})), live)
 
-        _, vjp = jax.vjp(live_tick, state, cs, {name: acc[name] for name in live}, primals)
+        _, vjp = jax.vjp(live_tick, *_live((state, cs, acc), live), primals)
         *ct, d = vjp(tuple(ct))
         return tuple(ct), [a + b for a, b in zip(grad, d)], prefetched
 

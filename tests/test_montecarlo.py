@@ -169,7 +169,8 @@ def test_failures_are_detected_and_classified(robot, reference):
 
 def test_fivebar_montecarlo_cli(tmp_path):
     gains = tmp_path / "gains.json"
-    gains.write_text(json.dumps({**TUNED.to_dict(), "controller": ctl.ControllerConfig().to_dict()}))
+    gains.write_text(json.dumps({**TUNED.to_dict(),
+                                 "controller": ctl.ControllerConfig().to_dict()}))
     out = tmp_path / "mc"
     rc = cli.main(["montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "8",
                    "--duration", "0.3", "--out", str(out), "--chunk", "4", "--traces", "4",

@@ -35,11 +35,10 @@ def add_arguments(p):
 
 
 def _config(d: dict, args):
-    from fivebar_jax.control import ControllerConfig
+    from fivebar_jax.commands.tune import recorded_controller
 
-    given = d.get("controller", {}) if isinstance(d.get("controller"), dict) else {}
     try:
-        return controller_config(args, ControllerConfig.from_dict(given))
+        return controller_config(args, recorded_controller(d))
     except ValueError as exc:
         raise ValueError(f"gains JSON: {exc}") from None
 

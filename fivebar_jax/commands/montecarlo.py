@@ -100,8 +100,8 @@ def run(args) -> int:
 
     from fivebar_jax import montecarlo as mc
     from fivebar_jax.commands.simulate import resolve_params
-    from fivebar_jax.commands.tune import read_gains_json, read_uncertainty
-    from fivebar_jax.control import ControllerConfig, quantization_rms
+    from fivebar_jax.commands.tune import read_gains_json, read_uncertainty, recorded_controller
+    from fivebar_jax.control import quantization_rms
     from fivebar_jax.reporting import write_summary
     from fivebar_jax.stability import check_gains, stability_margins
 
@@ -115,8 +115,7 @@ def run(args) -> int:
     plant_p = resolve_params(args.params, None)
     model_p = resolve_params(args.model_params, plant_p)
     gains, doc = read_gains_json(args.gains)
-    config = ControllerConfig.from_dict(doc["controller"] if isinstance(
-        doc.get("controller"), dict) else {})
+    config = recorded_controller(doc)
     check_gains(gains, config)
     unc = read_uncertainty(args.uncertainty)
     changes = {k: v for k, v in (("sensor_noise_counts", args.sensor_noise),

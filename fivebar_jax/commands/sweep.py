@@ -224,8 +224,7 @@ def run(args) -> int:
         front = []
     write_summary(os.path.join(args.out, "summary.json"), {
         "rows": rows, "tuned": tuned, "pareto_front": [tuned[i]["name"] for i in front],
-        "files": files, "controller": {"rate_hz": config.rate_hz,
-                                       "quantize": config.quantize}})
+        "files": files, "controller": config.to_dict()})
     width = max(len(n) for n, _ in gain_sets)
     print(f"{'gains':<{width}}  " + "  ".join(f"T={T:g}s" for T in args.periods))
     for name, _ in gain_sets:

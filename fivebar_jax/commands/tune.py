@@ -118,6 +118,15 @@ def read_gains_json(path):
     return gains, d
 
 
+def recorded_controller(doc: dict):
+    """The ControllerConfig a gains JSON's "controller" object records (what the gains were
+    tuned for); defaults where it has none; ValueError on unknown or bad settings."""
+    from fivebar_jax.control import ControllerConfig
+
+    given = doc.get("controller")
+    return ControllerConfig.from_dict(given if isinstance(given, dict) else {})
+
+
 def runtime_controller(args):
     """The runtime's default ControllerConfig with the controller options given."""
     from fivebar_jax.control import ControllerConfig
