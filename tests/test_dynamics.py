@@ -160,6 +160,20 @@ def test_reciprocal_has_the_derivatives_of_one_over_y():
     assert isinstance(cf.reciprocal(np.asarray([2.0])), np.ndarray)  # NumPy stays NumPy
 
 
+def test_unit_vector_has_the_derivatives_of_cos_and_sin():
+    from fivebar_jax import closed_form as cf
+    t = jnp.asarray(np.random.default_rng(4).uniform(-7.0, 7.0, 50))
+    dt = jnp.asarray(np.random.default_rng(5).normal(size=50))
+    want = jax.jvp(lambda v: (jnp.cos(v), jnp.sin(v)), (t,), (dt,))
+    got = jax.jvp(cf.unit_vector, (t,), (dt,))
+    for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(g, w, rtol=1e-15, atol=1e-15)
+    loss = lambda v: jnp.sum(v[0] ** 3 * v[1])  # noqa: E731
+    np.testing.assert_allclose(jax.grad(lambda v: loss(cf.unit_vector(v)))(t),
+                               jax.grad(lambda v: loss((jnp.cos(v), jnp.sin(v))))(t),
+                               rtol=1e-13, atol=1e-15)
+
+
 def test_float32_dynamics():
     p32 = rich_params().astype(jnp.float32)
     th, w, a = random_states(rich_params(), n=50)
