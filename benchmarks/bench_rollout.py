@@ -189,9 +189,8 @@ def numpy_rollout(offs, ref):
     lumped = cf.lumped_dynamics(p)
 
     def terms(theta, omega):
-        e2 = (np.cos(theta[:, 0]), np.sin(theta[:, 0]))
-        e5 = (np.cos(theta[:, 1]), np.sin(theta[:, 1]))
-        return cf.dynamics_terms(lumped, e2, e5, omega[:, 0], omega[:, 1])
+        conf = cf.configuration(lumped.lengths, lumped.sigma, theta[:, 0], theta[:, 1])
+        return cf.dynamics_terms(lumped, conf, omega[:, 0], omega[:, 1])
 
     for k in range(th_ref.shape[0]):
         meas = np.round(th / q) * q

@@ -44,21 +44,6 @@ def reciprocal(y):
     return 1.0 / y if array_namespace(y) is np else _reciprocal(y)
 
 
-@jax.custom_jvp
-def unit_vector(t):
-    """e = (cos t, sin t). Its derivative (-sin t, cos t) dt reuses the two values, so reverse
-    mode evaluates no sine or cosine beyond the forward's (whether a GPU compiler would merge
-    the repeated ones is not ours to rely on)."""
-    return jnp.cos(t), jnp.sin(t)
-
-
-@unit_vector.defjvp
-def _unit_vector_jvp(primals, tangents):
-    (t,), (dt,) = primals, tangents
-    c, s = unit_vector(t)
-    return (c, s), (-s * dt, c * dt)
-
-
 def dot(a, b):
     return a[0] * b[0] + a[1] * b[1]
 
@@ -91,23 +76,133 @@ def directions(lengths, sigma, e2, e5):
     return e3, e4
 
 
-def passive_jacobian(lengths, e2, e3, e4, e5):
-    """(j00, j01, j10, j11) of (omega3, omega4) = Jp (omega2, omega5):
-    omega3 = (L5 sin(t4 - t5) w5 - L2 sin(t4 - t2) w2) / (L3 sin(t4 - t3)),
-    omega4 = (L2 sin(t3 - t2) w2 - L5 sin(t3 - t5) w5) / (L4 sin(t3 - t4))."""
+class Configuration(NamedTuple):
+    """The loop's trigonometry at one configuration (``configuration``), each entry (...,).
+
+    e2, e3, e4, e5: link directions ((x, y) tuples); c_ij, s_ij: cos and sin of t_j - t_i for
+    the link pairs the kinematics and dynamics couple (dot(e_i, e_j), cross(e_i, e_j));
+    k3, k4 = 1 / (L3 sin(t3 - t4)), 1 / (L4 sin(t3 - t4)); j00 .. j11: the passive Jacobian,
+    (w3, w4) = Jp (w2, w5), with
+    w3 = (L5 sin(t4 - t5) w5 - L2 sin(t4 - t2) w2) / (L3 sin(t4 - t3)),
+    w4 = (L2 sin(t3 - t2) w2 - L5 sin(t3 - t5) w5) / (L4 sin(t3 - t4)).
+    """
+
+    e2: tuple
+    e3: tuple
+    e4: tuple
+    e5: tuple
+    c23: Any
+    s23: Any
+    c24: Any
+    s24: Any
+    c53: Any
+    s53: Any
+    c54: Any
+    s54: Any
+    c34: Any
+    s34: Any
+    k3: Any
+    k4: Any
+    j00: Any
+    j01: Any
+    j10: Any
+    j11: Any
+
+
+def _passive_terms(lengths, s23, s24, s53, s54, s34):
+    """(k3, k4, j00, j01, j10, j11) of ``Configuration`` from the pair sines (one division)."""
     _, l2, l3, l4, l5 = lengths
-    k3, k4 = _passive_scales(lengths, e3, e4)
-    return (l2 * cross(e2, e4) * k3, -l5 * cross(e5, e4) * k3,
-            l2 * cross(e2, e3) * k4, -l5 * cross(e5, e3) * k4)
+    inv_s43 = reciprocal(-s34)
+    k3, k4 = inv_s43 * (1.0 / l3), inv_s43 * (1.0 / l4)
+    # negated products, not lengths: Pallas' Triton lowering cannot negate a constant input
+    return k3, k4, l2 * s24 * k3, -(l5 * s54) * k3, l2 * s23 * k4, -(l5 * s53) * k4
 
 
-def _passive_scales(lengths, e3, e4):
-    """1 / (L3 sin(t3 - t4)) and 1 / (L4 sin(t3 - t4)), with a single division."""
-    inv_s34 = reciprocal(cross(e4, e3))
-    return inv_s34 * (1.0 / lengths[2]), inv_s34 * (1.0 / lengths[3])
+_PAIRS = ((2, 3), (2, 4), (5, 3), (5, 4), (3, 4))
 
 
-def passive_bias(lengths, e2, e3, e4, e5, w2, w3, w4, w5):
+def _configuration(lengths, sigma, t2, t5) -> Configuration:
+    xp = array_namespace(t2)
+    e2, e5 = (xp.cos(t2), xp.sin(t2)), (xp.cos(t5), xp.sin(t5))
+    e3, e4 = directions(lengths, sigma, e2, e5)
+    e = {2: e2, 3: e3, 4: e4, 5: e5}
+    pairs = {}
+    for i, j in _PAIRS:
+        pairs[f"c{i}{j}"], pairs[f"s{i}{j}"] = dot(e[i], e[j]), cross(e[i], e[j])
+    passive = _passive_terms(lengths, *(pairs[f"s{i}{j}"] for i, j in _PAIRS))
+    return Configuration(e2, e3, e4, e5, **pairs,
+                         **dict(zip(("k3", "k4", "j00", "j01", "j10", "j11"), passive)))
+
+
+@jax.custom_jvp
+def _configuration_ad(lengths, sigma, t2, t5):
+    return _configuration(lengths, sigma, t2, t5)
+
+
+def _instantiate(tangent, primal):
+    if isinstance(tangent, jax.custom_derivatives.SymbolicZero):
+        return jnp.zeros_like(primal)
+    return tangent
+
+
+def _configuration_jvp(primals, tangents):
+    """Tangents in angle space: every entry is a function of the link angles, whose rates are
+    dt3 = j00 dt2 + j01 dt5, dt4 = j10 dt2 + j11 dt5; de_k = perp(e_k) dt_k,
+    d cos(t_j - t_i) = -sin(t_j - t_i) (dt_j - dt_i), d sin(...) = cos(...) (dt_j - dt_i).
+    Reverse mode then costs a few operations per entry instead of the transposed vector
+    algebra (the passive directions' square root and division among it). Tangents of the
+    lengths or sigma, where there are any, come from autodiff of the formulas."""
+    lengths, sigma, t2, t5 = primals
+    dlengths, dsigma, dt2, dt5 = tangents
+    conf = _configuration(lengths, sigma, t2, t5)
+    dt2, dt5 = _instantiate(dt2, t2), _instantiate(dt5, t5)
+    dt = {2: dt2, 5: dt5, 3: conf.j00 * dt2 + conf.j01 * dt5, 4: conf.j10 * dt2 + conf.j11 * dt5}
+    d = {}
+    for k in (2, 3, 4, 5):
+        e = getattr(conf, f"e{k}")
+        d[f"e{k}"] = (-e[1] * dt[k], e[0] * dt[k])
+    for i, j in _PAIRS:
+        c, s = getattr(conf, f"c{i}{j}"), getattr(conf, f"s{i}{j}")
+        rate = dt[j] - dt[i]
+        d[f"c{i}{j}"], d[f"s{i}{j}"] = -s * rate, c * rate
+    # k3 = r / L3, k4 = r / L4 with r = -1 / s34: dr = r^2 ds34, so dk = k u with u = r ds34
+    _, l2, l3, _, l5 = lengths
+    u = (conf.k3 * l3) * d["s34"]
+    d["k3"], d["k4"] = conf.k3 * u, conf.k4 * u
+    d["j00"] = l2 * conf.k3 * d["s24"] + conf.j00 * u
+    d["j01"] = conf.j01 * u - l5 * conf.k3 * d["s54"]
+    d["j10"] = l2 * conf.k4 * d["s23"] + conf.j10 * u
+    d["j11"] = conf.j11 * u - l5 * conf.k4 * d["s53"]
+    dconf = Configuration(**d)
+    shape, dshape = (*lengths, sigma), (*dlengths, dsigma)
+    moving = [k for k, tangent in enumerate(dshape)
+              if not isinstance(tangent, jax.custom_derivatives.SymbolicZero)]
+    if moving:
+        def of_moving(*x):
+            full = list(shape)
+            for k, v in zip(moving, x):
+                full[k] = v
+            return _configuration(tuple(full[:5]), full[5], t2, t5)
+
+        _, by_shape = jax.jvp(of_moving, [shape[k] for k in moving],
+                              [dshape[k] for k in moving])
+        dconf = jax.tree_util.tree_map(jnp.add, dconf, by_shape)
+    return conf, dconf
+
+
+_configuration_ad.defjvp(_configuration_jvp, symbolic_zeros=True)
+
+
+def configuration(lengths, sigma, t2, t5) -> Configuration:
+    """``Configuration`` of the actuated angles t2, t5 [rad] (...,); lengths = (L1, .., L5),
+    sigma = assembly mode (``directions``); NaN where the loop cannot close. Differentiable,
+    with derivatives formed in angle space (``_configuration_jvp``)."""
+    if array_namespace(t2) is np:
+        return _configuration(lengths, sigma, t2, t5)
+    return _configuration_ad(tuple(lengths), sigma, t2, t5)
+
+
+def passive_bias(lengths, conf: Configuration, w2, w3, w4, w5):
     """Velocity-product part (b3, b4) of the passive accelerations:
     (alpha3, alpha4) = Jp (alpha2, alpha5) + (b3, b4), with
     b3 = (L2 w2^2 cos(t2 - t4) + L3 w3^2 cos(t3 - t4) - L5 w5^2 cos(t5 - t4) - L4 w4^2)
@@ -115,28 +210,25 @@ def passive_bias(lengths, e2, e3, e4, e5, w2, w3, w4, w5):
     b4 = (L5 w5^2 cos(t5 - t3) + L4 w4^2 cos(t4 - t3) - L2 w2^2 cos(t2 - t3) - L3 w3^2)
          / (L4 sin(t3 - t4))."""
     _, l2, l3, l4, l5 = lengths
-    k3, k4 = _passive_scales(lengths, e3, e4)
-    b3 = -(l2 * w2**2 * dot(e2, e4) + l3 * w3**2 * dot(e3, e4) - l5 * w5**2 * dot(e5, e4)
-           - l4 * w4**2) * k3
-    b4 = (l5 * w5**2 * dot(e5, e3) + l4 * w4**2 * dot(e4, e3) - l2 * w2**2 * dot(e2, e3)
-          - l3 * w3**2) * k4
+    b3 = -(l2 * w2**2 * conf.c24 + l3 * w3**2 * conf.c34 - l5 * w5**2 * conf.c54
+           - l4 * w4**2) * conf.k3
+    b4 = (l5 * w5**2 * conf.c53 + l4 * w4**2 * conf.c34 - l2 * w2**2 * conf.c23
+          - l3 * w3**2) * conf.k4
     return b3, b4
 
 
-def jacobian(lengths, e2, e3, e4, e5):
+def jacobian(lengths, conf: Configuration):
     """(J00, J01, J10, J11) of V_P = J omega."""
     _, l2, _, _, l5 = lengths
-    s43 = cross(e3, e4)  # sin(t4 - t3)
-    k2 = l2 * cross(e2, e3) / s43
-    k5 = l5 * cross(e5, e4) / s43
-    return k2 * e4[1], -k5 * e3[1], -k2 * e4[0], k5 * e3[0]
+    inv_s34 = reciprocal(conf.s34)  # 1 / sin(t4 - t3)
+    k2, k5 = l2 * conf.s23 * inv_s34, l5 * conf.s54 * inv_s34
+    return k2 * conf.e4[1], -k5 * conf.e3[1], -k2 * conf.e4[0], k5 * conf.e3[0]
 
 
-def singularity(e2, e3, e4, e5):
+def singularity(conf: Configuration):
     """(type1, type2) = (min(|sin(t3 - t2)|, |sin(t4 - t5)|), |sin(t3 - t4)|)."""
-    xp = array_namespace(e2[0])
-    t1 = xp.minimum(xp.abs(cross(e2, e3)), xp.abs(cross(e5, e4)))
-    return t1, xp.abs(cross(e4, e3))
+    xp = array_namespace(conf.s23)
+    return xp.minimum(xp.abs(conf.s23), xp.abs(conf.s54)), xp.abs(conf.s34)
 
 
 class LumpedDynamics(NamedTuple):
@@ -204,10 +296,10 @@ def lumped_dynamics(p) -> LumpedDynamics:
         gamma5=gamma(3, m[2], l5))
 
 
-def dynamics_terms(k: LumpedDynamics, e2, e5, w2, w5):
+def dynamics_terms(k: LumpedDynamics, conf: Configuration, w2, w5):
     """(m00, m01, m11, cw2, cw5, g2, g5): M (armature included), C w and g of the actuated
-    coordinates, from the lumped constants k (``lumped_dynamics``), the actuated link
-    directions e2, e5 and rates w2, w5.
+    coordinates, from the lumped constants k (``lumped_dynamics``), the configuration conf
+    (``configuration`` of k.lengths, k.sigma) and the actuated rates w2, w5.
 
     With the passive rates (w3, w4) = Jp (w2, w5), the passive velocity-product accelerations
     (b3, b4) (``passive_bias``), p3, p4 of ``lumped_dynamics`` and their quadrature parts
@@ -219,15 +311,12 @@ def dynamics_terms(k: LumpedDynamics, e2, e5, w2, w5):
           + j4 (q4 w5^2 + a4 b4);
     g = -(u2 gamma2 . e2 + u5 gamma5 . e5 + j3 gamma3 . e3 + j4 gamma4 . e4).
     """
-    e3, e4 = directions(k.lengths, k.sigma, e2, e5)
-    j00, j01, j10, j11 = passive_jacobian(k.lengths, e2, e3, e4, e5)
+    j00, j01, j10, j11 = conf.j00, conf.j01, conf.j10, conf.j11
     w3 = j00 * w2 + j01 * w5
     w4 = j10 * w2 + j11 * w5
-    b3, b4 = passive_bias(k.lengths, e2, e3, e4, e5, w2, w3, w4, w5)
-    d23, x23 = dot(e2, e3), cross(e2, e3)
-    d54, x54 = dot(e5, e4), cross(e5, e4)
-    p3, q3 = k.kd3 * d23 - k.kx3 * x23, k.kd3 * x23 + k.kx3 * d23
-    p4, q4 = k.kd4 * d54 - k.kx4 * x54, k.kd4 * x54 + k.kx4 * d54
+    b3, b4 = passive_bias(k.lengths, conf, w2, w3, w4, w5)
+    p3, q3 = k.kd3 * conf.c23 - k.kx3 * conf.s23, k.kd3 * conf.s23 + k.kx3 * conf.c23
+    p4, q4 = k.kd4 * conf.c54 - k.kx4 * conf.s54, k.kd4 * conf.s54 + k.kx4 * conf.c54
     m00 = k.d2 + j00 * (2.0 * p3 + k.a3 * j00) + k.a4 * j10 * j10
     m01 = p3 * j01 + k.a3 * j00 * j01 + p4 * j10 + k.a4 * j10 * j11
     m11 = k.d5 + j11 * (2.0 * p4 + k.a4 * j11) + k.a3 * j01 * j01
@@ -235,9 +324,9 @@ def dynamics_terms(k: LumpedDynamics, e2, e5, w2, w5):
     f4 = q4 * w5 * w5 + k.a4 * b4
     cw2 = p3 * b3 - q3 * w3 * w3 + j00 * f3 + j10 * f4
     cw5 = p4 * b4 - q4 * w4 * w4 + j01 * f3 + j11 * f4
-    g3, g4 = dot(k.gamma3, e3), dot(k.gamma4, e4)
-    g2 = -(dot(k.gamma2, e2) + j00 * g3 + j10 * g4)
-    g5 = -(dot(k.gamma5, e5) + j01 * g3 + j11 * g4)
+    g3, g4 = dot(k.gamma3, conf.e3), dot(k.gamma4, conf.e4)
+    g2 = -(dot(k.gamma2, conf.e2) + j00 * g3 + j10 * g4)
+    g5 = -(dot(k.gamma5, conf.e5) + j01 * g3 + j11 * g4)
     return m00, m01, m11, cw2, cw5, g2, g5
 
 

@@ -33,9 +33,9 @@ def _e(t):
 
 def _closed_form_terms(p: FiveBarParams, th, w):
     """(M, C w, g) from the hand-derived closed form (``closed_form.dynamics_terms``)."""
-    e2, e5 = cf.unit_vector(th[..., 0]), cf.unit_vector(th[..., 1])
-    m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(cf.lumped_dynamics(p), e2, e5,
-                                                        w[..., 0], w[..., 1])
+    lumped = cf.lumped_dynamics(p)
+    conf = cf.configuration(lumped.lengths, lumped.sigma, th[..., 0], th[..., 1])
+    m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(lumped, conf, w[..., 0], w[..., 1])
     return (kin._mat2(m00, m01, m01, m11), jnp.stack([cw2, cw5], -1),
             jnp.stack([g2, g5], -1))
 

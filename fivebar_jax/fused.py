@@ -183,11 +183,6 @@ def _joint(a: ActuatorParams, j: int) -> ActuatorParams:
     return ActuatorParams(**{f.name: getattr(a, f.name)[j] for f in dataclasses.fields(a)})
 
 
-def _unit_vectors(th: _Joints):
-    """(e2, e5) = ((cos theta2, sin theta2), (cos theta5, sin theta5)), as in dynamics.py."""
-    return cf.unit_vector(th.j2), cf.unit_vector(th.j5)
-
-
 # ---------------------------------------------------------------------------------------------
 # The closed loop on per-joint components.
 
@@ -256,16 +251,16 @@ def _closed_loop(values, s: _Statics):
 
     def accel(th: _Joints, w: _Joints, tau: _Joints) -> _Joints:
         """forward_dynamics of the plant, per component."""
-        e2, e5 = _unit_vectors(th)
-        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(plant_dyn, e2, e5, w.j2, w.j5)
+        conf = cf.configuration(plant_dyn.lengths, plant_dyn.sigma, th.j2, th.j5)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(plant_dyn, conf, w.j2, w.j5)
         rhs2 = tau.j2 - cw2 - g2 - friction_torque(plant_act[0], w.j2)
         rhs5 = tau.j5 - cw5 - g5 - friction_torque(plant_act[1], w.j5)
         return _Joints(*cf.solve2(m00, m01, m11, rhs2, rhs5))
 
     def inverse(th: _Joints, w: _Joints, alpha: _Joints) -> _Joints:
         """inverse_dynamics of the controller's model, per component."""
-        e2, e5 = _unit_vectors(th)
-        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(model_dyn, e2, e5, w.j2, w.j5)
+        conf = cf.configuration(model_dyn.lengths, model_dyn.sigma, th.j2, th.j5)
+        m00, m01, m11, cw2, cw5, g2, g5 = cf.dynamics_terms(model_dyn, conf, w.j2, w.j5)
         return _Joints(m00 * alpha.j2 + m01 * alpha.j5 + cw2 + g2
                        + friction_torque(model_act[0], w.j2),
                        m01 * alpha.j2 + m11 * alpha.j5 + cw5 + g5
@@ -306,9 +301,8 @@ def _closed_loop(values, s: _Statics):
         err = _Joints(th_ref.j2 - th.j2, th_ref.j5 - th.j5)
         min1, min2 = acc["min_type1"], acc["min_type2"]
         if s.singularity_check:
-            e2, e5 = _unit_vectors(th)
-            e3, e4 = cf.directions(plant_dyn.lengths, plant_dyn.sigma, e2, e5)
-            type1, type2 = cf.singularity(e2, e3, e4, e5)
+            type1, type2 = cf.singularity(
+                cf.configuration(plant_dyn.lengths, plant_dyn.sigma, th.j2, th.j5))
             min1, min2 = jnp.minimum(min1, type1), jnp.minimum(min2, type2)
         bad = (~(jnp.isfinite(th.j2) & jnp.isfinite(th.j5))
                | ~((jnp.abs(err.j2) <= DIVERGENCE_RAD) & (jnp.abs(err.j5) <= DIVERGENCE_RAD))

@@ -92,13 +92,11 @@ def _lengths(p):
     return tuple(p.lengths[i] for i in range(5))
 
 
-def _directions(p, th, assembly=None):
-    """(e2, e3, e4, e5) as component tuples (see ``closed_form.directions``)."""
+def _configuration(p, th, assembly=None) -> cf.Configuration:
+    """``closed_form.configuration`` of the actuated angles (..., 2) (see ``link_directions``
+    for the assembly mode)."""
     sigma = p.assembly_mode if assembly is None else assembly
-    e2 = (jnp.cos(th[..., 0]), jnp.sin(th[..., 0]))
-    e5 = (jnp.cos(th[..., 1]), jnp.sin(th[..., 1]))
-    e3, e4 = cf.directions(_lengths(p), sigma, e2, e5)
-    return e2, e3, e4, e5
+    return cf.configuration(_lengths(p), sigma, th[..., 0], th[..., 1])
 
 
 def link_directions(p: FiveBarParams, th, assembly=None):
@@ -107,7 +105,8 @@ def link_directions(p: FiveBarParams, th, assembly=None):
     ``assembly`` = sign of cross(C - D, P - D); default ``p.assembly_mode`` (paper: +1, P
     above the line D->C). NaN where the loop cannot be assembled (|C - D| > L3 + L4).
     """
-    return tuple(_pack(e) for e in _directions(p, th, assembly))
+    conf = _configuration(p, th, assembly)
+    return tuple(_pack(e) for e in (conf.e2, conf.e3, conf.e4, conf.e5))
 
 
 def passive_angles(p: FiveBarParams, th, assembly=None):
@@ -143,8 +142,9 @@ def matvec2(m, v):
 
 def passive_jacobian(p: FiveBarParams, th, assembly=None):
     """d(theta3, theta4)/d(theta2, theta5), (..., 2, 2): passive rates = Jp @ omega
-    (formulas in ``closed_form.passive_jacobian``)."""
-    return _mat2(*cf.passive_jacobian(_lengths(p), *_directions(p, th, assembly)))
+    (formulas in ``closed_form.Configuration``)."""
+    conf = _configuration(p, th, assembly)
+    return _mat2(conf.j00, conf.j01, conf.j10, conf.j11)
 
 
 def passive_rates(p: FiveBarParams, th, w, assembly=None):
@@ -154,7 +154,7 @@ def passive_rates(p: FiveBarParams, th, w, assembly=None):
 
 def jacobian(p: FiveBarParams, th, assembly=None):
     """J (..., 2, 2) with V_P = J @ omega."""
-    return _mat2(*cf.jacobian(_lengths(p), *_directions(p, th, assembly)))
+    return _mat2(*cf.jacobian(_lengths(p), _configuration(p, th, assembly)))
 
 
 def inverse_jacobian(p: FiveBarParams, th, assembly=None):
@@ -170,11 +170,10 @@ def inverse_jacobian(p: FiveBarParams, th, assembly=None):
 def passive_acceleration_bias(p: FiveBarParams, th, w, assembly=None):
     """Velocity-product part of the passive accelerations, (..., 2):
     (alpha3, alpha4) = Jp @ alpha + bias."""
-    e = _directions(p, th, assembly)
-    j00, j01, j10, j11 = cf.passive_jacobian(_lengths(p), *e)
+    conf = _configuration(p, th, assembly)
     w2, w5 = _unpack(w)
-    return _pack(cf.passive_bias(_lengths(p), *e, w2, j00 * w2 + j01 * w5, j10 * w2 + j11 * w5,
-                                 w5))
+    return _pack(cf.passive_bias(_lengths(p), conf, w2, conf.j00 * w2 + conf.j01 * w5,
+                                 conf.j10 * w2 + conf.j11 * w5, w5))
 
 
 def end_effector_velocity(p: FiveBarParams, th, w, assembly=None):
@@ -239,7 +238,7 @@ class Singularity(NamedTuple):
 
 
 def singularity_measures(p: FiveBarParams, th, assembly=None) -> Singularity:
-    return Singularity(*cf.singularity(*_directions(p, th, assembly)))
+    return Singularity(*cf.singularity(_configuration(p, th, assembly)))
 
 
 def reachability_margin(p: FiveBarParams, xy):

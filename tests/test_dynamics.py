@@ -1,6 +1,8 @@
 """Dynamics: closed form vs the paper's method with JAX Jacobians vs an independent
 Lagrangian, energy balance of the integrated plant, friction."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -160,18 +162,41 @@ def test_reciprocal_has_the_derivatives_of_one_over_y():
     assert isinstance(cf.reciprocal(np.asarray([2.0])), np.ndarray)  # NumPy stays NumPy
 
 
-def test_unit_vector_has_the_derivatives_of_cos_and_sin():
+def test_configuration_derivatives_equal_autodiff_of_its_formulas():
+    """configuration's angle-space JVP against autodiff of the same formulas (the vector
+    algebra of the loop closure), for angle, length and assembly-mode tangents, forward and
+    reverse mode."""
     from fivebar_jax import closed_form as cf
-    t = jnp.asarray(np.random.default_rng(4).uniform(-7.0, 7.0, 50))
-    dt = jnp.asarray(np.random.default_rng(5).normal(size=50))
-    want = jax.jvp(lambda v: (jnp.cos(v), jnp.sin(v)), (t,), (dt,))
-    got = jax.jvp(cf.unit_vector, (t,), (dt,))
+    p = fb.FiveBarParams.virtual_robot()
+    th, _ = kin.sample_states(p, 40, seed=6)
+    t2, t5 = jnp.asarray(th[:, 0]), jnp.asarray(th[:, 1])
+    lengths = tuple(p.lengths[i] for i in range(5))
+    rng = np.random.default_rng(7)
+    dt2, dt5 = (jnp.asarray(rng.normal(size=40)) for _ in range(2))
+    dl = tuple(jnp.asarray(x) for x in rng.normal(size=5) * 0.1)
+    zero_dl = tuple(0.0 * x for x in dl)
+    for tangents in ((dl, 0.0, dt2, dt5), (zero_dl, 0.0, dt2, dt5), (dl, 0.0, 0 * dt2, 0 * dt5),
+                     (zero_dl, 0.5, 0 * dt2, 0 * dt5)):
+        got = jax.jvp(cf.configuration, (lengths, 1.0, t2, t5), tangents)
+        want = jax.jvp(cf._configuration, (lengths, 1.0, t2, t5), tangents)
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(g, w, rtol=1e-11, atol=1e-12)
+    weights = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=40)),
+                                     cf._configuration(lengths, 1.0, t2, t5))
+
+    def loss(fn, ls, sigma, a, b):
+        conf = fn(ls, sigma, a, b)
+        return sum(jnp.sum(w * x ** 2) for w, x in zip(jax.tree_util.tree_leaves(weights),
+                                                        jax.tree_util.tree_leaves(conf)))
+
+    got = jax.grad(functools.partial(loss, cf.configuration), argnums=(0, 1, 2, 3))(
+        lengths, 1.0, t2, t5)
+    want = jax.grad(functools.partial(loss, cf._configuration), argnums=(0, 1, 2, 3))(
+        lengths, 1.0, t2, t5)
     for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
-        np.testing.assert_allclose(g, w, rtol=1e-15, atol=1e-15)
-    loss = lambda v: jnp.sum(v[0] ** 3 * v[1])  # noqa: E731
-    np.testing.assert_allclose(jax.grad(lambda v: loss(cf.unit_vector(v)))(t),
-                               jax.grad(lambda v: loss((jnp.cos(v), jnp.sin(v))))(t),
-                               rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(g, w, rtol=1e-10, atol=1e-12)
+    numpy_lengths = tuple(np.asarray(p.lengths))  # NumPy stays NumPy
+    assert isinstance(cf.configuration(numpy_lengths, 1.0, th[:, 0], th[:, 1]).s34, np.ndarray)
 
 
 def test_float32_dynamics():
