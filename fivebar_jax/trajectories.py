@@ -133,6 +133,17 @@ def fourier_excitation(p: FiveBarParams, t, theta0, a, b, base_frequency) -> Tra
     return from_joint(p, t, theta, omega, alpha)
 
 
+def rest_to_rest(a, b):
+    """``fourier_excitation`` coefficients a, b (2, n) with the first harmonic's replaced so
+    that the excitation starts at rest: omega(0) = sum_l a_l = 0 and
+    alpha(0) = wf sum_l l b_l = 0. NumPy in, NumPy out; JAX arrays (differentiable) otherwise."""
+    xp = np if isinstance(a, np.ndarray) and isinstance(b, np.ndarray) else jnp
+    ell = xp.arange(1, a.shape[-1] + 1)
+    a0 = -xp.sum(a[:, 1:], axis=1, keepdims=True)
+    b0 = -xp.sum(ell[1:] * b[:, 1:], axis=1, keepdims=True)
+    return xp.concatenate([a0, a[:, 1:]], axis=1), xp.concatenate([b0, b[:, 1:]], axis=1)
+
+
 def check_trajectory(p: FiveBarParams, traj: Trajectory, margin=kin.DEFAULT_SINGULARITY_MARGIN):
     """Raise KinematicsError if the reference leaves the workspace or nears a singularity."""
     kin.check_reachable(p, traj.xy)

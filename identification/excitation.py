@@ -30,15 +30,6 @@ REFERENCE_COLUMNS = ("t", "theta2_ref", "theta5_ref", "omega2_ref", "omega5_ref"
                      "alpha2_ref", "alpha5_ref")
 
 
-def rest_to_rest(a, b):
-    """Coefficients (2, n) with omega(0) = sum a = 0 and alpha(0) ~ sum l b = 0."""
-    n = a.shape[-1]
-    ell = jnp.arange(1, n + 1)
-    a = a.at[:, 0].set(-jnp.sum(a[:, 1:], axis=1))
-    b = b.at[:, 0].set(-jnp.sum(ell[1:] * b[:, 1:], axis=1))
-    return a, b
-
-
 @dataclasses.dataclass(frozen=True)
 class Excitation:
     """The designed trajectory: theta0 (2,), a, b (2, n), base_frequency [Hz], condition
@@ -89,7 +80,7 @@ def design_excitation(params: FiveBarParams, n_harmonics: int = 5,
     lim = params.actuators.torque_limit
 
     def parts(z):
-        a_, b_ = rest_to_rest(z["a"], z["b"])
+        a_, b_ = tr.rest_to_rest(z["a"], z["b"])
         traj = tr.fourier_excitation(params, t, z["theta0"], a_, b_, base_frequency)
         y = reg.regressor(params, traj.theta, traj.omega, traj.alpha)[..., ind]
         sv = jnp.linalg.svd(y.reshape(-1, y.shape[-1]), compute_uv=False)
@@ -133,7 +124,7 @@ def design_excitation(params: FiveBarParams, n_harmonics: int = 5,
             best, best_value = z, float(log_cond)
         z = z_new
     log_cond, s1, s2, gap, frac = (np.asarray(x) for x in parts(best))
-    a_f, b_f = rest_to_rest(best["a"], best["b"])
+    a_f, b_f = tr.rest_to_rest(best["a"], best["b"])
     return Excitation(theta0=np.asarray(best["theta0"]), a=np.asarray(a_f), b=np.asarray(b_f),
                       base_frequency=base_frequency, cond_initial=cond0,
                       cond_final=float(np.exp(log_cond)),

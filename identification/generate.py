@@ -87,16 +87,6 @@ class NoisyActuator:
         return (self.inner.step(inner, tau + self.noise[k], dt), k + 1)
 
 
-def _rest_to_rest(a, b):
-    """Fourier coefficients (2, n) with omega(0) = alpha(0) = 0: fix the first harmonic."""
-    n = a.shape[1]
-    ell = np.arange(1, n + 1)
-    a, b = a.copy(), b.copy()
-    a[:, 0] = -a[:, 1:].sum(axis=1)
-    b[:, 0] = -(ell[1:] * b[:, 1:]).sum(axis=1)
-    return a, b
-
-
 def random_excitation(template: FiveBarParams, t, rng, n_harmonics: int = 5,
                       base_frequency: float = 0.25, amplitude: float = 0.35,
                       torque_fraction: float = 0.6, margin: float = 0.15, tries: int = 200):
@@ -107,7 +97,8 @@ def random_excitation(template: FiveBarParams, t, rng, n_harmonics: int = 5,
     theta_c = np.asarray(kin.inverse_kinematics(template, jnp.asarray(CENTER_XY)))
     lim = np.asarray(template.actuators.torque_limit)
     for _ in range(tries):
-        a, b = _rest_to_rest(rng.normal(size=(2, n_harmonics)), rng.normal(size=(2, n_harmonics)))
+        a, b = tr.rest_to_rest(rng.normal(size=(2, n_harmonics)),
+                               rng.normal(size=(2, n_harmonics)))
         probe = tr.fourier_excitation(template, t, jnp.zeros(2), a, b, base_frequency)
         dev = np.asarray(probe.theta)
         scale = amplitude / np.max(np.abs(dev - dev.mean(axis=0)))

@@ -3,12 +3,30 @@ the trajectory feasible; `fivebar excitation` writes a reference the controller 
 
 import json
 
+import jax.numpy as jnp
 import numpy as np
 
 from fivebar_jax import cli
 from fivebar_jax import kinematics as kin
+from fivebar_jax import trajectories as tr
 from fivebar_jax.identification import excitation as exc
 from fivebar_jax.identification import generate as gen
+
+
+def test_rest_to_rest_starts_the_excitation_at_rest():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(2, 5)), rng.normal(size=(2, 5))
+    prior = gen.cad_prior()
+    t = np.linspace(0.0, 1.0, 11)
+    for coeffs, kind in ((tr.rest_to_rest(a, b), np.ndarray),
+                         (tr.rest_to_rest(jnp.asarray(a), jnp.asarray(b)), jnp.ndarray)):
+        assert all(isinstance(c, kind) for c in coeffs)
+        np.testing.assert_array_equal(np.asarray(coeffs[0])[:, 1:], a[:, 1:])  # only l = 1
+        theta0 = kin.inverse_kinematics(prior, jnp.asarray(gen.CENTER_XY))
+        traj = tr.fourier_excitation(prior, jnp.asarray(t), theta0, *coeffs, 0.25)
+        np.testing.assert_allclose(np.asarray(traj.omega[0]), 0.0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(traj.alpha[0]), 0.0, atol=1e-12)
+        assert np.all(np.abs(np.asarray(traj.omega[1:])) > 0)  # and moves afterwards
 
 
 def test_design_lowers_condition_number_and_stays_feasible():
