@@ -154,9 +154,23 @@ def _configuration_jvp(primals, tangents):
     lengths or sigma, where there are any, come from autodiff of the formulas."""
     lengths, sigma, t2, t5 = primals
     dlengths, dsigma, dt2, dt5 = tangents
-    conf = _configuration(lengths, sigma, t2, t5)
+    shape, dshape = (*lengths, sigma), (*dlengths, dsigma)
+    moving = [k for k, tangent in enumerate(dshape)
+              if not isinstance(tangent, jax.custom_derivatives.SymbolicZero)]
+    if moving:
+        def of_moving(*x):
+            full = list(shape)
+            for k, v in zip(moving, x):
+                full[k] = v
+            return _configuration(tuple(full[:5]), full[5], t2, t5)
+
+        conf, by_shape = jax.jvp(of_moving, [shape[k] for k in moving],
+                                 [dshape[k] for k in moving])
+    else:
+        conf = _configuration(lengths, sigma, t2, t5)
     dt2, dt5 = _instantiate(dt2, t2), _instantiate(dt5, t5)
-    dt = {2: dt2, 5: dt5, 3: conf.j00 * dt2 + conf.j01 * dt5, 4: conf.j10 * dt2 + conf.j11 * dt5}
+    dt3, dt4 = passive_rates(conf, dt2, dt5)
+    dt = {2: dt2, 3: dt3, 4: dt4, 5: dt5}
     d = {}
     for k in (2, 3, 4, 5):
         e = getattr(conf, f"e{k}")
@@ -174,18 +188,7 @@ def _configuration_jvp(primals, tangents):
     d["j10"] = l2 * conf.k4 * d["s23"] + conf.j10 * u
     d["j11"] = conf.j11 * u - l5 * conf.k4 * d["s53"]
     dconf = Configuration(**d)
-    shape, dshape = (*lengths, sigma), (*dlengths, dsigma)
-    moving = [k for k, tangent in enumerate(dshape)
-              if not isinstance(tangent, jax.custom_derivatives.SymbolicZero)]
     if moving:
-        def of_moving(*x):
-            full = list(shape)
-            for k, v in zip(moving, x):
-                full[k] = v
-            return _configuration(tuple(full[:5]), full[5], t2, t5)
-
-        _, by_shape = jax.jvp(of_moving, [shape[k] for k in moving],
-                              [dshape[k] for k in moving])
         dconf = jax.tree_util.tree_map(jnp.add, dconf, by_shape)
     return conf, dconf
 
@@ -200,6 +203,11 @@ def configuration(lengths, sigma, t2, t5) -> Configuration:
     if array_namespace(t2) is np:
         return _configuration(lengths, sigma, t2, t5)
     return _configuration_ad(tuple(lengths), sigma, t2, t5)
+
+
+def passive_rates(conf: Configuration, w2, w5):
+    """(w3, w4) = Jp (w2, w5): the passive links' rates [rad/s]."""
+    return conf.j00 * w2 + conf.j01 * w5, conf.j10 * w2 + conf.j11 * w5
 
 
 def passive_bias(lengths, conf: Configuration, w2, w3, w4, w5):
@@ -312,8 +320,7 @@ def dynamics_terms(k: LumpedDynamics, conf: Configuration, w2, w5):
     g = -(u2 gamma2 . e2 + u5 gamma5 . e5 + j3 gamma3 . e3 + j4 gamma4 . e4).
     """
     j00, j01, j10, j11 = conf.j00, conf.j01, conf.j10, conf.j11
-    w3 = j00 * w2 + j01 * w5
-    w4 = j10 * w2 + j11 * w5
+    w3, w4 = passive_rates(conf, w2, w5)
     b3, b4 = passive_bias(k.lengths, conf, w2, w3, w4, w5)
     p3, q3 = k.kd3 * conf.c23 - k.kx3 * conf.s23, k.kd3 * conf.s23 + k.kx3 * conf.c23
     p4, q4 = k.kd4 * conf.c54 - k.kx4 * conf.s54, k.kd4 * conf.s54 + k.kx4 * conf.c54

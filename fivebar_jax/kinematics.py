@@ -149,7 +149,7 @@ def passive_jacobian(p: FiveBarParams, th, assembly=None):
 
 def passive_rates(p: FiveBarParams, th, w, assembly=None):
     """(omega3, omega4) (..., 2) from actuated angles and rates (..., 2)."""
-    return matvec2(passive_jacobian(p, th, assembly), w)
+    return _pack(cf.passive_rates(_configuration(p, th, assembly), *_unpack(w)))
 
 
 def jacobian(p: FiveBarParams, th, assembly=None):
@@ -160,20 +160,23 @@ def jacobian(p: FiveBarParams, th, assembly=None):
 def inverse_jacobian(p: FiveBarParams, th, assembly=None):
     """J^-1 (..., 2, 2) with omega = J^-1 @ V_P (the paper's eq. 21, re-derived):
     rows e3 / (L2 sin(t3 - t2)) and e4 / (L5 sin(t4 - t5))."""
-    e2, e3, e4, e5 = link_directions(p, th, assembly)
+    conf = _configuration(p, th, assembly)
     l2, l5 = p.lengths[1], p.lengths[4]
-    row2 = e3 / (l2 * _cross(e2, e3))[..., None]
-    row5 = e4 / (l5 * _cross(e5, e4))[..., None]
+    row2 = _pack(conf.e3) / (l2 * conf.s23)[..., None]
+    row5 = _pack(conf.e4) / (l5 * conf.s54)[..., None]
     return jnp.stack([row2, row5], axis=-2)
+
+
+def _passive_bias(p, conf: cf.Configuration, w):
+    """(b3, b4) of ``closed_form.passive_bias`` at rates w (..., 2)."""
+    w2, w5 = _unpack(w)
+    return cf.passive_bias(_lengths(p), conf, w2, *cf.passive_rates(conf, w2, w5), w5)
 
 
 def passive_acceleration_bias(p: FiveBarParams, th, w, assembly=None):
     """Velocity-product part of the passive accelerations, (..., 2):
     (alpha3, alpha4) = Jp @ alpha + bias."""
-    conf = _configuration(p, th, assembly)
-    w2, w5 = _unpack(w)
-    return _pack(cf.passive_bias(_lengths(p), conf, w2, conf.j00 * w2 + conf.j01 * w5,
-                                 conf.j10 * w2 + conf.j11 * w5, w5))
+    return _pack(_passive_bias(p, _configuration(p, th, assembly), w))
 
 
 def end_effector_velocity(p: FiveBarParams, th, w, assembly=None):
@@ -183,11 +186,11 @@ def end_effector_velocity(p: FiveBarParams, th, w, assembly=None):
 
 def end_effector_acceleration(p: FiveBarParams, th, w, alpha, assembly=None):
     """A_P (..., 2) [m/s^2] from actuated angles, rates and accelerations."""
-    e2, e3, _, _ = link_directions(p, th, assembly)
+    conf = _configuration(p, th, assembly)
+    e2, e3 = _pack(conf.e2), _pack(conf.e3)
     l2, l3 = p.lengths[1], p.lengths[2]
-    jp = passive_jacobian(p, th, assembly)
-    w3 = matvec2(jp, w)[..., 0]
-    a3 = matvec2(jp, alpha)[..., 0] + passive_acceleration_bias(p, th, w, assembly)[..., 0]
+    w3, _ = cf.passive_rates(conf, *_unpack(w))
+    a3 = cf.passive_rates(conf, *_unpack(alpha))[0] + _passive_bias(p, conf, w)[0]
     n2, n3 = _perp(e2), _perp(e3)
     return (l2 * (alpha[..., 0:1] * n2 - w[..., 0:1] ** 2 * e2)
             + l3 * (a3[..., None] * n3 - w3[..., None] ** 2 * e3))
