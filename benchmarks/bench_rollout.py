@@ -151,7 +151,7 @@ def pallas_check(dtype, ticks, batch=16, **kernel):
 def grad_fn(dtype, path, remat=True):
     """Reverse-mode d(sum of the batch's sse)/d gains, f(gains, offsets, ref) -> Gains, through
     ``path``: "fused", ``fused_summary_rollout`` with its default implementation (Pallas on a
-    GPU, XLA elsewhere) and its reverse pass (stored carries, ticks recomputed backwards);
+    GPU, XLA elsewhere) and its reverse pass (stored records, ticks recomputed backwards);
     "rollout", autodiff of ``rollout`` with (remat) or without ``jax.checkpoint`` on each
     tick."""
     p = _cast(PARAMS, dtype)
@@ -286,8 +286,8 @@ def main(argv=None):
     ap.add_argument("--pallas-warps", type=int, default=4, help="Triton warps per program")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per peer and batch")
     ap.add_argument("--grad-batch", type=int, default=1024,
-                    help="batch of the gradient through the fused rollout (its stored carries "
-                         "take 20 values per robot and tick: 410 MB per 1024 rollouts of 5 s "
+                    help="batch of the gradient through the fused rollout (its stored records "
+                         "take 11 values per robot and tick: 225 MB per 1024 rollouts of 5 s "
                          "in float32)")
     ap.add_argument("--grad-batch-rollout", type=int, default=256,
                     help="batch of the gradient through rollout (slower)")
@@ -415,7 +415,7 @@ def pallas_grad_check(ticks, batch=8):
 def gradient_cost(dtype, path, batch, ticks):
     """Reverse-mode gradient of a 5 s rollout vs the forward rollout of the same path, batch
     and horizon, with the compiled program's temporary memory; for "fused" also its two halves
-    (the forward pass that stores the carries, the reverse pass)."""
+    (the forward pass that stores the records, the reverse pass)."""
     ref = reference(ticks, dtype)
     offs = _offsets(batch, dtype)
     if path == "fused":

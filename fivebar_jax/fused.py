@@ -16,11 +16,12 @@ the controller's steps 2-4 are ``control.estimate_and_integrate`` and
 of the encoder is written here (Triton has no round-to-nearest-even; ``round_half_even`` is
 bit-identical to ``jnp.round``).
 
-Reverse mode has its own rule (``_summary_rows``): the forward kernel also stores each tick's
-carry, and a second kernel of the same form runs the ticks backwards, recomputing each tick from
-its stored carry and differentiating it with ``jax.vjp`` on the (BLOCK,) rows, so the gradient
-runs as fused as the rollout (Pallas on the GPU too) and needs no reductions inside the loop.
-Only the summary rows the loss uses are differentiated (and only what computes them).
+Reverse mode has its own rule (``_summary_rows``): the forward kernel also stores what the
+reverse pass needs of each tick (``_record``: the carry the tick reads and the branches of the
+running extrema), and a second kernel of the same form runs the ticks backwards, recomputing
+each tick from its record and differentiating it with ``jax.vjp`` on the (BLOCK,) rows, so the
+gradient runs as fused as the rollout (Pallas on the GPU too) and needs no reductions inside
+the loop. Only the summary rows the loss uses are differentiated (and only what computes them).
 
 Inside the kernel every per-robot quantity is a (BLOCK,) array and every quantity shared by the
 batch a scalar, so the kernel uses only element-wise primitives, scalar and contiguous row
@@ -191,11 +192,31 @@ IMPLEMENTATIONS = ("xla", "pallas", "pallas-interpret")
 # Rows without a derivative (counts and the failure flag): the reverse pass leaves them out.
 _COUNT_ROWS = ("saturated2", "saturated5", "failed")
 
-# Carry rows the reverse pass reads back after the plant and controller state: the running
-# maxima and minima (their cotangents depend on their values). The summary's sums and counts
-# feed nothing back into the loop; the reverse pass needs only their cotangents.
-_STORED_SUMMARY_ROWS = ("max_error2", "max_error5", "max_tau2", "max_tau5", "min_type1",
-                        "min_type2")
+# The running extrema of the summary, in the order of their branch codes (``_extremum``).
+_EXTREMA = (("max_error2", jnp.maximum), ("max_error5", jnp.maximum),
+            ("max_tau2", jnp.maximum), ("max_tau5", jnp.maximum),
+            ("min_type1", jnp.minimum), ("min_type2", jnp.minimum))
+
+
+def _extremum(k, op, acc, v, codes):
+    """op(acc, v) (jnp.maximum or jnp.minimum) of extremum k, and its branch.
+
+    codes None (forward): (op(acc, v), codes of this tick) where the code of extremum k,
+    4**k * (a + 2 b), records which side op's derivative takes: a = (v == result),
+    b = (acc == result) (both on a tie: half each; neither for NaN), as JAX's rule for
+    max/min does. codes given (reverse): (b' acc + a' v, None) with the weights a', b' of the
+    stored code, a value with op's derivative; the value itself is not used (the running
+    extrema are not stored, only their branches: one row per tick instead of six)."""
+    scale = np.dtype(v.dtype).type(4.0 ** k)
+    if codes is None:
+        out = op(acc, v)
+        a, b = v == out, acc == out
+        return out, jnp.where(a, scale, 0.0) + jnp.where(b, 2.0 * scale, 0.0)
+    c = jnp.floor(codes * (1.0 / scale))
+    c = c - 4.0 * jnp.floor(c * 0.25)  # a + 2 b, exact (power-of-two scalings of integers)
+    b = jnp.floor(c * 0.5)
+    a = c - 2.0 * b
+    return (b - 0.5 * a * b) * acc + (a - 0.5 * a * b) * v, None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,9 +255,10 @@ def _reference_at(ref_ref, t):
 
 def _closed_loop(values, s: _Statics):
     """(carry0, tick) of the closed loop whose params, gains and initial state are ``values``:
-    tick(reference_t, carry) -> carry (a pure function; reference_t from ``_reference_at``).
-    A carry is ((theta, omega), ControllerState, summary accumulators), every leaf a (BLOCK,)
-    array (per-joint pairs as _Joints)."""
+    tick(reference_t, carry, codes=None) -> (carry, codes) (a pure function; reference_t from
+    ``_reference_at``; codes: the branches of the running extrema, see ``_extremum``). A carry
+    is ((theta, omega), ControllerState, summary accumulators), every leaf a (BLOCK,) array
+    (per-joint pairs as _Joints)."""
     dtype, config = s.dtype, s.config
     plant, model = values["plant"], values["model"]
     # the params' constant combinations, outside the tick (the reverse pass recomputes those of
@@ -275,7 +297,7 @@ def _closed_loop(values, s: _Statics):
     sub = _rk4_step if s.integrator == "rk4" else _euler_step
     h = config.dt / s.substeps
 
-    def tick(reference_t, carry):
+    def tick(reference_t, carry, codes=None):
         (th, w), cs, acc = carry
         th_ref, w_ref, a_ref = reference_t
         th_m = measure(th)
@@ -299,28 +321,34 @@ def _closed_loop(values, s: _Statics):
                                  tau_cmd_prev=tau_cmd, tau_sat_prev=tau_sat)
         # rollout._update_summary, per component
         err = _Joints(th_ref.j2 - th.j2, th_ref.j5 - th.j5)
-        min1, min2 = acc["min_type1"], acc["min_type2"]
+        peaks = {"max_error2": jnp.abs(err.j2), "max_error5": jnp.abs(err.j5),
+                 "max_tau2": jnp.abs(tau_app.j2), "max_tau5": jnp.abs(tau_app.j5)}
         if s.singularity_check:
-            type1, type2 = cf.singularity(
+            peaks["min_type1"], peaks["min_type2"] = cf.singularity(
                 cf.configuration(plant_dyn.lengths, plant_dyn.sigma, th.j2, th.j5))
-            min1, min2 = jnp.minimum(min1, type1), jnp.minimum(min2, type2)
+        new, codes_out = {}, None
+        for k, (name, op) in enumerate(_EXTREMA):
+            if name not in peaks:
+                new[name] = acc[name]
+                continue
+            new[name], code = _extremum(k, op, acc[name], peaks[name], codes)
+            if code is not None:
+                codes_out = code if codes_out is None else codes_out + code
+        min1, min2 = new["min_type1"], new["min_type2"]
         bad = (~(jnp.isfinite(th.j2) & jnp.isfinite(th.j5))
                | ~((jnp.abs(err.j2) <= DIVERGENCE_RAD) & (jnp.abs(err.j5) <= DIVERGENCE_RAD))
                | ~(min1 >= SINGULARITY_MARGIN) | ~(min2 >= SINGULARITY_MARGIN))
-        new = {"min_type1": min1, "min_type2": min2,
-               "failed": jnp.where(bad, 1.0, acc["failed"])}
+        new["failed"] = jnp.where(bad, 1.0, acc["failed"])
         for j, n in ((0, "2"), (1, "5")):
             new["sse" + n] = acc["sse" + n] + err[j] ** 2
-            new["max_error" + n] = jnp.maximum(acc["max_error" + n], jnp.abs(err[j]))
             new["sum_tau2_" + n] = acc["sum_tau2_" + n] + tau_app[j] ** 2
-            new["max_tau" + n] = jnp.maximum(acc["max_tau" + n], jnp.abs(tau_app[j]))
             new["saturated" + n] = (acc["saturated" + n]
                                     + (tau_cmd[j] != tau_sat[j]).astype(dtype))
         # the plant over the tick (AnalyticPlant.step)
         state = (th, w)
         for _ in range(s.substeps):
             state = sub(accel, state, tau_app, h)
-        return state, cs, new
+        return (state, cs, new), codes_out
 
     th0 = _Joints(*(s.lanes(x) for x in values["theta0"]))
     w0 = _Joints(*(s.lanes(x) for x in values["omega0"]))
@@ -333,35 +361,60 @@ def _closed_loop(values, s: _Statics):
     return ((th0, w0), cs0, acc0), tick
 
 
-# (theta, omega), the controller state and the stored summary rows: 20 values per robot
-_N_STORED = 4 + 2 * len(dataclasses.fields(ctl.ControllerState)) + len(_STORED_SUMMARY_ROWS)
+def _record(s: _Statics, carry, codes):
+    """What the reverse pass reads of tick t (``n_record(s)`` rows): of the incoming carry
+    the plant state, the controller's last reading and integral, its velocity estimate (only
+    with the filter: without it the tick does not read it), the previous command's wind-up
+    direction (tau_cmd where it was saturated, else 0: the anti-windup test reads nothing else
+    of it; only with saturation) and tau_sat (only with the one-tick delay), then the tick's
+    branch codes of the running extrema (``_extremum``; the extrema themselves and the sums
+    feed nothing back into the loop)."""
+    (th, w), cs, _ = carry
+    rows = [th.j2, th.j5, w.j2, w.j5, *cs.theta_prev, *cs.int_e]
+    if s.config.filter_coefficient != 0.0:
+        rows += [*cs.omega]
+    if s.config.saturate:
+        rows += [jnp.where(c != t, c, 0.0) for c, t in zip(cs.tau_cmd_prev, cs.tau_sat_prev)]
+    if s.config.delay_ticks == 1:
+        rows += [*cs.tau_sat_prev]
+    return rows + [codes]
 
 
-def _stored_rows(carry):
-    """The _N_STORED carry rows the reverse pass needs (``_STORED_SUMMARY_ROWS`` after the
-    state)."""
-    state, cs, acc = carry
-    return jax.tree_util.tree_leaves((state, cs)) + [acc[k] for k in _STORED_SUMMARY_ROWS]
+def n_record(s: _Statics) -> int:
+    """Rows ``_record`` stores per tick and robot: 11 in the default configuration."""
+    return (9 + 2 * (s.config.filter_coefficient != 0.0) + 2 * bool(s.config.saturate)
+            + 2 * (s.config.delay_ticks == 1))
 
 
-def _restored(rows, template):
-    """The carry from ``_stored_rows``; the summary's sums and counts come from template
-    (their values do not enter any derivative)."""
-    state, cs, acc = template
-    treedef = jax.tree_util.tree_structure((state, cs))
-    n = treedef.num_leaves
-    state, cs = jax.tree_util.tree_unflatten(treedef, rows[:n])
-    return state, cs, {**acc, **dict(zip(_STORED_SUMMARY_ROWS, rows[n:]))}
+def _restored(s: _Statics, rows, template):
+    """(carry, codes) from ``_record``'s rows: a carry the tick computes the same derivatives
+    from (what it does not read, and the summary's values, come from template)."""
+    _, cs0, acc = template
+    rows = iter(rows)
+
+    def pair():
+        return _Joints(next(rows), next(rows))
+
+    th, w, theta_prev, int_e = pair(), pair(), pair(), pair()
+    omega = pair() if s.config.filter_coefficient != 0.0 else cs0.omega
+    windup = pair() if s.config.saturate else None
+    tau_sat = pair() if s.config.delay_ticks == 1 else cs0.tau_sat_prev
+    tau_cmd = tau_sat if windup is None else _Joints(
+        *(jnp.where(d != 0.0, d, t) for d, t in zip(windup, tau_sat)))
+    cs = ctl.ControllerState(theta_prev=theta_prev, omega=omega, int_e=int_e,
+                             tau_cmd_prev=tau_cmd, tau_sat_prev=tau_sat)
+    return ((th, w), cs, acc), next(rows)
 
 
 # lax.fori_loop with an int32 counter, written out as a scan: fori_loop's counter is int64
 # under jax_enable_x64, and 64-bit index arithmetic is slow on GPUs.
-def _loop(body, carry, length, collect=None):
-    """body(t, carry) -> carry for t = 0 .. length - 1; returns the last carry and, with
-    collect, collect(carry) of every tick's incoming carry stacked on a leading (length,) axis."""
+def _loop(body, carry, length):
+    """body(t, carry) -> (carry, y) for t = 0 .. length - 1; returns the last carry and the
+    y's stacked on a leading (length,) axis (None when y is None)."""
     def counted(c, _):
         t, inner = c
-        return (t + 1, body(t, inner)), None if collect is None else collect(inner)
+        inner, y = body(t, inner)
+        return (t + 1, inner), y
 
     (_, carry), ys = jax.lax.scan(counted, (np.int32(0), carry), None, length=length)
     return carry, ys
@@ -375,25 +428,30 @@ def _split_refs(refs, has_shared, has_rows):
 
 
 def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
-    """Summary rows (len(_SUMMARY_ROWS), BLOCK); with save, also every tick's incoming
-    ``_stored_rows`` (T, K, BLOCK) for the reverse pass (stored tick by tick into a Pallas
-    ref; as the loop's stacked outputs when the body runs as XLA)."""
+    """Summary rows (len(_SUMMARY_ROWS), BLOCK); with save, also every tick's ``_record``
+    (T, n_record, BLOCK) for the reverse pass (stored tick by tick into a Pallas ref; as the
+    loop's stacked outputs when the body runs as XLA: one (K, B) block per tick, so XLA writes
+    a single slice per tick, not K of them)."""
     shared_ref, rows_ref, (ref_ref, out_ref, *rest) = _split_refs(refs, has_shared, has_rows)
-    carries_ref = rest[0] if save else None
-    in_loop = save and not isinstance(carries_ref, _Sink)
+    records_ref = rest[0] if save else None
+    in_loop = save and not isinstance(records_ref, _Sink)
     carry0, tick = _closed_loop(_values(s, shared_ref, rows_ref), s)
 
     def body(t, carry):
-        if in_loop:
-            for k, row in enumerate(_stored_rows(carry)):
-                carries_ref[t, k, :] = row
-        return tick(_reference_at(ref_ref, t), carry)
+        new, codes = tick(_reference_at(ref_ref, t), carry)
+        if not save:
+            return new, None
+        rows = _record(s, carry, codes)
+        assert len(rows) == n_record(s)
+        if not in_loop:
+            return new, jnp.stack(rows)
+        for k, row in enumerate(rows):
+            records_ref[t, k, :] = row
+        return new, None
 
-    # one (K, B) block per tick: XLA then writes a single slice per tick, not K of them
-    collect = (lambda c: jnp.stack(_stored_rows(c))) if save and not in_loop else None
-    (_, _, acc), ys = _loop(body, carry0, s.ticks, collect)
+    (_, _, acc), ys = _loop(body, carry0, s.ticks)
     if ys is not None:
-        carries_ref[...] = ys
+        records_ref[...] = ys
     for k, name in enumerate(_SUMMARY_ROWS):
         out_ref[k, :] = acc[name]
 
@@ -405,15 +463,15 @@ def _live(carry, live):
 
 
 def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
-    """Reverse pass: from the stored carries (T, K, BLOCK) and the cotangents of the ``live``
+    """Reverse pass: from the stored records (T, K, BLOCK) and the cotangents of the ``live``
     summary rows (len(live), BLOCK), the cotangent of each ``perturbed`` input, (kind, index)
     of a shared or row slot, per robot: (len(perturbed), BLOCK). Each tick is recomputed from
-    its stored carry and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
+    its stored record and differentiated by ``jax.vjp`` (element-wise on (BLOCK,) rows: shared
     scalars are differentiated as rows, so no reductions run inside the loop). A summary row
     feeds only itself (and the underivable ``failed``), so rows whose cotangent is zero and the
     counts (``_COUNT_ROWS``) are left out of the differentiated tick, and with them what
     computes only them (e.g. the singularity measures when the loss has no min_type)."""
-    shared_ref, rows_ref, (ref_ref, carries_ref, ct_ref, grad_ref) = _split_refs(
+    shared_ref, rows_ref, (ref_ref, records_ref, ct_ref, grad_ref) = _split_refs(
         refs, has_shared, has_rows)
     base = _values(s, shared_ref, rows_ref)
     slot_leaves, slot_def = jax.tree_util.tree_flatten(s.slots)
@@ -433,8 +491,8 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
     ct_final = (zeros(state0), zeros(cs0), {name: ct_ref[k, :] for k, name in enumerate(live)})
 
     def stored_at(t):
-        """Tick t's stored carry rows and reference."""
-        return [carries_ref[t, k, :] for k in range(_N_STORED)], _reference_at(ref_ref, t)
+        """Tick t's stored rows and reference."""
+        return [records_ref[t, k, :] for k in range(n_record(s))], _reference_at(ref_ref, t)
 
     def body(i, carry):
         ct, grad, (rows, reference_t) = carry
@@ -442,14 +500,15 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
         # the next (earlier) tick's loads are issued before this tick's arithmetic, so their
         # latency can overlap it
         prefetched = stored_at(jnp.maximum(t - 1, 0))
-        state, cs, acc = _restored(rows, carry0)
+        (state, cs, acc), codes = _restored(s, rows, carry0)
 
         def live_tick(state, cs, live_acc, pv):
-            return _live(closed_loop(pv)[1](reference_t, (state, cs, {**acc, **live_acc})), live)
+            carry = (state, cs, {**acc, **live_acc})
+            return _live(closed_loop(pv)[1](reference_t, carry, codes)[0], live)
 
         _, vjp = jax.vjp(live_tick, *_live((state, cs, acc), live), primals)
         *ct, d = vjp(tuple(ct))
-        return tuple(ct), [a + b for a, b in zip(grad, d)], prefetched
+        return (tuple(ct), [a + b for a, b in zip(grad, d)], prefetched), None
 
     init = (ct_final, [jnp.zeros_like(p) for p in primals], stored_at(np.int32(s.ticks - 1)))
     (ct0, grad, _), _ = _loop(body, init, s.ticks)
@@ -533,18 +592,18 @@ class _Program:
         )(*inputs)
 
     def forward(self, shared, rows, ref6, save=False):
-        """[summary rows (len(_SUMMARY_ROWS), n_pad)] and with save the stored carries
-        (T, _N_STORED, n_pad)."""
+        """[summary rows (len(_SUMMARY_ROWS), n_pad)] and with save the stored records
+        (T, n_record, n_pad)."""
         inputs, specs = self._inputs(shared, rows, ref6)
-        leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, _N_STORED)] if save else [])
+        leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, n_record(self.s))] if save else [])
         return self._run(functools.partial(_forward_kernel, save=save), inputs, specs, leads)
 
-    def backward(self, shared, rows, ref6, carries, ct_live, live, perturbed):
+    def backward(self, shared, rows, ref6, records, ct_live, live, perturbed):
         """Per-robot cotangents (len(perturbed), n) of the perturbed slots from the cotangents
         ct_live (len(live), n) of the summary rows named ``live`` (the others' are zero)."""
         inputs, specs = self._inputs(shared, rows, ref6)
-        inputs += [carries, jnp.pad(ct_live, ((0, 0), (0, self.n_pad - self.n)))]
-        specs += [self._spec((self.s.ticks, _N_STORED)), self._spec((len(live),))]
+        inputs += [records, jnp.pad(ct_live, ((0, 0), (0, self.n_pad - self.n)))]
+        specs += [self._spec((self.s.ticks, n_record(self.s))), self._spec((len(live),))]
         kernel = functools.partial(_backward_kernel, perturbed=tuple(perturbed),
                                    live=tuple(live))
         (grad,) = self._run(kernel, inputs, specs, [(len(perturbed),)])
@@ -553,8 +612,8 @@ class _Program:
 
 def _summary_rows(program: _Program, shared, rows, ref6):
     """The summary rows of the closed loop, a tuple of (n,) arrays in ``_SUMMARY_ROWS``' order,
-    with a reverse-mode rule: the forward pass also stores every tick's carry, the reverse pass
-    (``_backward_kernel``) runs the ticks backwards, recomputing each from its carry. Symbolic
+    with a reverse-mode rule: the forward pass also stores every tick's record, the reverse pass
+    (``_backward_kernel``) runs the ticks backwards, recomputing each from its record. Symbolic
     zeros tell which inputs are differentiated (only their cotangents are computed) and which
     rows the loss uses (only those are differentiated)."""
     n = program.n
@@ -571,13 +630,13 @@ def _summary_rows(program: _Program, shared, rows, ref6):
             raise ValueError("fused_summary_rollout is not differentiable with respect to the "
                              "reference trajectory (differentiate rollout.rollout instead)")
         shared_v, rows_v = [x.value for x in shared], [x.value for x in rows]
-        out, carries = program.forward(shared_v, rows_v, ref6.value, save=True)
+        out, records = program.forward(shared_v, rows_v, ref6.value, save=True)
         marks = ([() if x.perturbed else None for x in shared],
                  [() if x.perturbed else None for x in rows])
-        return split(out), (shared_v, rows_v, ref6.value, carries, marks)
+        return split(out), (shared_v, rows_v, ref6.value, records, marks)
 
     def bwd(res, ct_out):
-        shared_v, rows_v, ref6_v, carries, (shared_marks, row_marks) = res
+        shared_v, rows_v, ref6_v, records, (shared_marks, row_marks) = res
         perturbed = ([("shared", i) for i, m in enumerate(shared_marks) if m is not None]
                      + [("row", i) for i, m in enumerate(row_marks) if m is not None])
         # a symbolic zero is a row the loss does not use; counts and flags have no derivative
@@ -586,7 +645,7 @@ def _summary_rows(program: _Program, shared, rows, ref6):
         ct_shared, ct_rows = [None] * len(shared_v), [None] * len(rows_v)
         if perturbed and live:
             ct_live = jnp.stack([ct_out[_SUMMARY_ROWS.index(name)] for name in live])
-            grad = program.backward(shared_v, rows_v, ref6_v, carries, ct_live, live,
+            grad = program.backward(shared_v, rows_v, ref6_v, records, ct_live, live,
                                     perturbed)
             for k, (kind, i) in enumerate(perturbed):
                 if kind == "shared":
@@ -627,12 +686,13 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     batched, else the unbatched shapes of ``rollout``'s summary.
 
     Differentiable in reverse mode in every implementation, with respect to the params, the
-    gains and the initial state (not the reference): the forward pass then also stores each
-    tick's carry (T x 20 values per robot: T * 20 * B * itemsize bytes, e.g. 410 MB for 5 s of
-    1,024 robots in float32) and a second kernel runs the ticks backwards, recomputing each from
-    its carry and differentiating it with ``jax.vjp`` on the robots' rows. The summary's maxima
-    and minima have the subgradients ``jnp.maximum``/``minimum`` give; counts and ``failed``
-    have none. Forward-only calls store nothing. Forward mode (``jax.jvp``, ``jacfwd``) is not
+    gains and the initial state (not the reference): the forward pass then also stores what the
+    reverse pass needs of each tick (K values per robot and tick, T * K * B * itemsize bytes;
+    K = 11 by default, 2 more with the velocity filter, 2 more with the one-tick delay, 2 fewer
+    without saturation; e.g. 225 MB for 5 s of 1,024 robots in float32) and a second kernel
+    runs the ticks backwards, recomputing each from its record and differentiating it with
+    ``jax.vjp`` on the robots' rows. The summary's maxima and minima have the subgradients
+    ``jnp.maximum``/``minimum`` give; counts and ``failed`` have none. Forward-only calls store nothing. Forward mode (``jax.jvp``, ``jacfwd``) is not
     available (a custom VJP has no JVP rule): use ``rollout.rollout`` for it.
     """
     config = ctl.ControllerConfig() if config is None else config

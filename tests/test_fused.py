@@ -11,7 +11,8 @@ import pytest
 import fivebar_jax as fb
 from fivebar_jax import control as ctl
 from fivebar_jax import trajectories as tr
-from fivebar_jax.fused import TRITON_PRIMITIVES, fused_summary_rollout, round_half_even
+from fivebar_jax.fused import (TRITON_PRIMITIVES, _extremum, fused_summary_rollout,
+                               round_half_even)
 from fivebar_jax.plants.analytic import AnalyticPlant
 from fivebar_jax.rollout import rollout
 
@@ -111,6 +112,29 @@ def test_round_half_even_is_jnp_round():
         ]).astype(dtype)
         got = np.asarray(jax.jit(round_half_even)(jnp.asarray(x)))
         np.testing.assert_array_equal(got, np.asarray(jnp.round(jnp.asarray(x))))
+
+
+def test_extremum_codes_give_the_derivative_of_max_and_min():
+    """The reverse pass differentiates a running extremum from the branch code the forward
+    stored, not from the extremum's value: for every branch (the new value wins, the old one
+    does, a tie, a NaN) of jnp.maximum and jnp.minimum, as extremum k of six packed in one
+    code, the blend's derivatives equal those of the op (and the forward value is the op's)."""
+    acc = jnp.asarray([1.0, 3.0, 2.0, np.nan, 1.0, -0.0])
+    v = jnp.asarray([2.0, 1.0, 2.0, 1.0, np.nan, 0.0])
+    others = np.asarray([0, 1, 2, 3, 1, 2], float)  # codes of the other five extrema
+    for k in (0, 3, 5):
+        for op in (jnp.maximum, jnp.minimum):
+            out, code = _extremum(k, op, acc, v, None)
+            np.testing.assert_array_equal(out, op(acc, v))
+            packed = code + sum(4.0 ** i * others[(i + k) % 6] for i in range(6) if i != k)
+
+            def blend(a, b, codes):
+                return _extremum(k, op, a, b, codes)[0]
+
+            for argnum in (0, 1):
+                got = jax.vmap(jax.grad(blend, argnum))(acc, v, packed)
+                want = jax.vmap(jax.grad(op, argnum))(acc, v)
+                np.testing.assert_array_equal(got, want, err_msg=f"{op.__name__} k={k}")
 
 
 @IMPLEMENTATIONS
@@ -393,6 +417,29 @@ def test_gradient_of_per_robot_inputs_and_maxima(implementation):
         assert np.any(np.abs(np.asarray(w)) > 0), name
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-8, atol=1e-12,
                                    err_msg=name)
+
+
+def test_gradient_without_saturation_with_delay_matches_rollout():
+    """Without saturation the reverse pass stores no wind-up direction, with the one-tick delay
+    it stores the applied torque: d (sse + peak torque) / d gains still equals autodiff of
+    ``rollout`` (float64)."""
+    n = 2
+    ref = reference(0.08)
+    cfg = ctl.ControllerConfig(saturate=False, delay_ticks=1)
+    theta0 = ref[0][0] + jnp.asarray([[1e-3, -2e-3], [-1e-3, 1e-3]])
+    g0 = ctl.Gains.paper_hardware()
+
+    def loss(s):
+        return jnp.sum(s.sse) + 1e-3 * jnp.sum(s.max_tau)
+
+    got = jax.jit(jax.grad(lambda g: loss(fused_summary_rollout(
+        VIRTUAL, VIRTUAL, g, ref, cfg, theta0, implementation="xla"))))(g0)
+    want = jax.grad(lambda g: loss(batched_rollout(
+        VIRTUAL, VIRTUAL, g, ref, cfg, theta0, jnp.zeros(2), "euler", 1, True, batch=n)))(g0)
+    for name in ("kp", "kv", "ki"):
+        w = np.asarray(getattr(want, name))
+        assert np.all(np.abs(w) > 0), name
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), w, rtol=1e-8, err_msg=name)
 
 
 def test_gradient_of_a_loss_on_one_row_only():
