@@ -362,7 +362,7 @@ def _closed_loop(values, s: _Statics):
 
 
 def _record(s: _Statics, carry, codes):
-    """What the reverse pass reads of tick t (``n_record(s)`` rows): of the incoming carry
+    """What the reverse pass reads of tick t (``_n_record(s)`` rows): of the incoming carry
     the plant state, the controller's last reading and integral, its velocity estimate (only
     with the filter: without it the tick does not read it), the previous command's wind-up
     direction (tau_cmd where it was saturated, else 0: the anti-windup test reads nothing else
@@ -380,7 +380,7 @@ def _record(s: _Statics, carry, codes):
     return rows + [codes]
 
 
-def n_record(s: _Statics) -> int:
+def _n_record(s: _Statics) -> int:
     """Rows ``_record`` stores per tick and robot: 11 in the default configuration."""
     return (9 + 2 * (s.config.filter_coefficient != 0.0) + 2 * bool(s.config.saturate)
             + 2 * (s.config.delay_ticks == 1))
@@ -429,9 +429,9 @@ def _split_refs(refs, has_shared, has_rows):
 
 def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
     """Summary rows (len(_SUMMARY_ROWS), BLOCK); with save, also every tick's ``_record``
-    (T, n_record, BLOCK) for the reverse pass (stored tick by tick into a Pallas ref; as the
-    loop's stacked outputs when the body runs as XLA: one (K, B) block per tick, so XLA writes
-    a single slice per tick, not K of them)."""
+    (T, K, BLOCK), K = ``_n_record(s)``, for the reverse pass (stored tick by tick into a Pallas
+    ref; as the loop's stacked outputs when the body runs as XLA: one (K, B) block per tick, so
+    XLA writes a single slice per tick, not K of them)."""
     shared_ref, rows_ref, (ref_ref, out_ref, *rest) = _split_refs(refs, has_shared, has_rows)
     records_ref = rest[0] if save else None
     in_loop = save and not isinstance(records_ref, _Sink)
@@ -442,7 +442,7 @@ def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
         if not save:
             return new, None
         rows = _record(s, carry, codes)
-        assert len(rows) == n_record(s)
+        assert len(rows) == _n_record(s)
         if not in_loop:
             return new, jnp.stack(rows)
         for k, row in enumerate(rows):
@@ -492,7 +492,7 @@ def _backward_kernel(*refs, s: _Statics, has_shared, has_rows, perturbed, live):
 
     def stored_at(t):
         """Tick t's stored rows and reference."""
-        return [records_ref[t, k, :] for k in range(n_record(s))], _reference_at(ref_ref, t)
+        return [records_ref[t, k, :] for k in range(_n_record(s))], _reference_at(ref_ref, t)
 
     def body(i, carry):
         ct, grad, (rows, reference_t) = carry
@@ -593,9 +593,9 @@ class _Program:
 
     def forward(self, shared, rows, ref6, save=False):
         """[summary rows (len(_SUMMARY_ROWS), n_pad)] and with save the stored records
-        (T, n_record, n_pad)."""
+        (T, _n_record(s), n_pad)."""
         inputs, specs = self._inputs(shared, rows, ref6)
-        leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, n_record(self.s))] if save else [])
+        leads = [(len(_SUMMARY_ROWS),)] + ([(self.s.ticks, _n_record(self.s))] if save else [])
         return self._run(functools.partial(_forward_kernel, save=save), inputs, specs, leads)
 
     def backward(self, shared, rows, ref6, records, ct_live, live, perturbed):
@@ -603,7 +603,7 @@ class _Program:
         ct_live (len(live), n) of the summary rows named ``live`` (the others' are zero)."""
         inputs, specs = self._inputs(shared, rows, ref6)
         inputs += [records, jnp.pad(ct_live, ((0, 0), (0, self.n_pad - self.n)))]
-        specs += [self._spec((self.s.ticks, n_record(self.s))), self._spec((len(live),))]
+        specs += [self._spec((self.s.ticks, _n_record(self.s))), self._spec((len(live),))]
         kernel = functools.partial(_backward_kernel, perturbed=tuple(perturbed),
                                    live=tuple(live))
         (grad,) = self._run(kernel, inputs, specs, [(len(perturbed),)])
@@ -692,8 +692,9 @@ def fused_summary_rollout(plant_params: FiveBarParams, model_params: FiveBarPara
     without saturation; e.g. 225 MB for 5 s of 1,024 robots in float32) and a second kernel
     runs the ticks backwards, recomputing each from its record and differentiating it with
     ``jax.vjp`` on the robots' rows. The summary's maxima and minima have the subgradients
-    ``jnp.maximum``/``minimum`` give; counts and ``failed`` have none. Forward-only calls store nothing. Forward mode (``jax.jvp``, ``jacfwd``) is not
-    available (a custom VJP has no JVP rule): use ``rollout.rollout`` for it.
+    ``jnp.maximum``/``minimum`` give; counts and ``failed`` have none. Forward-only calls store
+    nothing. Forward mode (``jax.jvp``, ``jacfwd``) is not available (a custom VJP has no JVP
+    rule): use ``rollout.rollout`` for it.
     """
     config = ctl.ControllerConfig() if config is None else config
     if integrator not in INTEGRATORS:
