@@ -361,49 +361,49 @@ def _closed_loop(values, s: _Statics):
     return ((th0, w0), cs0, acc0), tick
 
 
-def _record(s: _Statics, carry, codes):
-    """What the reverse pass reads of tick t (``_n_record(s)`` rows): of the incoming carry
-    the plant state, the controller's last reading and integral, its velocity estimate (only
-    with the filter: without it the tick does not read it), the previous command's wind-up
-    direction (tau_cmd where it was saturated, else 0: the anti-windup test reads nothing else
-    of it; only with saturation) and tau_sat (only with the one-tick delay), then the tick's
-    branch codes of the running extrema (``_extremum``; the extrema themselves and the sums
-    feed nothing back into the loop)."""
-    (th, w), cs, _ = carry
-    rows = [th.j2, th.j5, w.j2, w.j5, *cs.theta_prev, *cs.int_e]
-    if s.config.filter_coefficient != 0.0:
-        rows += [*cs.omega]
-    if s.config.saturate:
-        rows += [jnp.where(c != t, c, 0.0) for c, t in zip(cs.tau_cmd_prev, cs.tau_sat_prev)]
-    if s.config.delay_ticks == 1:
-        rows += [*cs.tau_sat_prev]
-    return rows + [codes]
+def _record_pairs(s: _Statics):
+    """The per-joint pairs of tick t's incoming carry that the reverse pass reads, in the
+    order ``_record`` stores them: the plant state, the controller's last reading and
+    integral, its velocity estimate (only with the filter: without it the tick does not read
+    it), the previous command's wind-up direction (tau_cmd where it was saturated, else 0: the
+    anti-windup test reads nothing else of it; only with saturation) and tau_sat (only with the
+    one-tick delay)."""
+    c = s.config
+    return (("theta", "omega", "theta_prev", "int_e")
+            + (("omega_estimate",) if c.filter_coefficient != 0.0 else ())
+            + (("windup",) if c.saturate else ()) + (("tau_sat",) if c.delay_ticks == 1 else ()))
 
 
 def _n_record(s: _Statics) -> int:
     """Rows ``_record`` stores per tick and robot: 11 in the default configuration."""
-    return (9 + 2 * (s.config.filter_coefficient != 0.0) + 2 * bool(s.config.saturate)
-            + 2 * (s.config.delay_ticks == 1))
+    return 2 * len(_record_pairs(s)) + 1
+
+
+def _record(s: _Statics, carry, codes):
+    """What the reverse pass reads of tick t: the ``_record_pairs`` of its incoming carry, then
+    the tick's branch codes of the running extrema (``_extremum``; the extrema themselves and
+    the sums feed nothing back into the loop)."""
+    (th, w), cs, _ = carry
+    windup = [jnp.where(c != t, c, 0.0) for c, t in zip(cs.tau_cmd_prev, cs.tau_sat_prev)]
+    pairs = {"theta": th, "omega": w, "theta_prev": cs.theta_prev, "int_e": cs.int_e,
+             "omega_estimate": cs.omega, "windup": windup, "tau_sat": cs.tau_sat_prev}
+    return [row for name in _record_pairs(s) for row in pairs[name]] + [codes]
 
 
 def _restored(s: _Statics, rows, template):
     """(carry, codes) from ``_record``'s rows: a carry the tick computes the same derivatives
     from (what it does not read, and the summary's values, come from template)."""
     _, cs0, acc = template
-    rows = iter(rows)
-
-    def pair():
-        return _Joints(next(rows), next(rows))
-
-    th, w, theta_prev, int_e = pair(), pair(), pair(), pair()
-    omega = pair() if s.config.filter_coefficient != 0.0 else cs0.omega
-    windup = pair() if s.config.saturate else None
-    tau_sat = pair() if s.config.delay_ticks == 1 else cs0.tau_sat_prev
+    names = _record_pairs(s)
+    pairs = {name: _Joints(rows[2 * k], rows[2 * k + 1]) for k, name in enumerate(names)}
+    tau_sat = pairs.get("tau_sat", cs0.tau_sat_prev)
+    windup = pairs.get("windup")
     tau_cmd = tau_sat if windup is None else _Joints(
         *(jnp.where(d != 0.0, d, t) for d, t in zip(windup, tau_sat)))
-    cs = ctl.ControllerState(theta_prev=theta_prev, omega=omega, int_e=int_e,
-                             tau_cmd_prev=tau_cmd, tau_sat_prev=tau_sat)
-    return ((th, w), cs, acc), next(rows)
+    cs = ctl.ControllerState(theta_prev=pairs["theta_prev"],
+                             omega=pairs.get("omega_estimate", cs0.omega),
+                             int_e=pairs["int_e"], tau_cmd_prev=tau_cmd, tau_sat_prev=tau_sat)
+    return ((pairs["theta"], pairs["omega"]), cs, acc), rows[2 * len(names)]
 
 
 # lax.fori_loop with an int32 counter, written out as a scan: fori_loop's counter is int64
@@ -442,7 +442,6 @@ def _forward_kernel(*refs, s: _Statics, has_shared, has_rows, save):
         if not save:
             return new, None
         rows = _record(s, carry, codes)
-        assert len(rows) == _n_record(s)
         if not in_loop:
             return new, jnp.stack(rows)
         for k, row in enumerate(rows):
