@@ -64,7 +64,7 @@ def run_sysid(logs, prior, window_s=0.5):
     import mujoco
     from mujoco import sysid
 
-    from fivebar_jax.plants import mjcf
+    from fivebar_jax.sim.plants import mjcf
 
     spec = mujoco.MjSpec.from_string(mjcf.mjcf_xml(prior, timestep=1e-3))
     for j in ("joint2", "joint5"):
@@ -136,7 +136,7 @@ def main(argv=None):
     folder = tempfile.mkdtemp(prefix="bench-ident-")
     plant = None
     if args.plant == "mjx":
-        from fivebar_jax.plants.mjx import MJXPlant
+        from fivebar_jax.sim.plants.mjx import MJXPlant
 
         plant = MJXPlant.create(truth)
     t0 = time.perf_counter()
@@ -178,7 +178,7 @@ def main(argv=None):
             "model_vs_truth_rel_rms": model_torque_error(pi_s, truth, prior, hs)}
         print("sysid", json.dumps(result["mujoco_sysid"], indent=1), flush=True)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    from fivebar_jax.atomic import write_json_atomic
+    from fivebar_jax.io.atomic import write_json_atomic
 
     write_json_atomic(args.out, result)
     print(json.dumps(result, indent=1))

@@ -21,7 +21,7 @@ import platform
 import sys
 import time
 
-from fivebar_jax.cli import one_cpu_device_per_core
+from fivebar_jax.cli.main import one_cpu_device_per_core
 
 if "--xla-devices" not in sys.argv:
     one_cpu_device_per_core()  # before JAX starts its CPU backend
@@ -49,9 +49,9 @@ def main():
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
 
-    from fivebar_jax import control as ctl
-    from fivebar_jax import montecarlo as mc
-    from fivebar_jax.params import FiveBarParams
+    from fivebar_jax.control import ctc as ctl
+    from fivebar_jax.studies import montecarlo as mc
+    from fivebar_jax.model.params import FiveBarParams
 
     gains = ctl.Gains.from_dict(TUNED if args.gains is None else json.load(open(args.gains)))
     p = FiveBarParams.virtual_robot()

@@ -10,7 +10,7 @@ Peers, measured in the same run on the same machine:
   * fused-f32 / fused-f64 (and fused-f32-rk4x4): ``fivebar_jax.fused.fused_summary_rollout``
     with implementation="xla", the tick written on per-joint (B,) rows, one XLA loop over the
     ticks (the CPU path of the Monte Carlo);
-  * jax-f32 / jax-f64: ``fivebar_jax.rollout.rollout`` with ``AnalyticPlant`` (vmap over batch);
+  * jax-f32 / jax-f64: ``fivebar_jax.sim.rollout.rollout`` with ``AnalyticPlant`` (vmap over batch);
   * mjx: the same controller driving ``plants.mjx.MJXPlant`` (MuJoCo XLA) on the same model;
   * mujoco-c: MuJoCo's C engine through ``plants.mujoco_c`` (``mujoco.rollout``, threads=cores);
   * numpy: a plain NumPy loop over ticks (vectorised over the batch) running the same
@@ -47,7 +47,7 @@ import platform
 import sys
 import time
 
-from fivebar_jax.cli import one_cpu_device_per_core
+from fivebar_jax.cli.main import one_cpu_device_per_core
 
 one_cpu_device_per_core()  # before JAX starts its CPU backend
 
@@ -57,13 +57,13 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 import fivebar_jax as fb  # noqa: E402
-from fivebar_jax import closed_form as cf  # noqa: E402
-from fivebar_jax import control as ctl  # noqa: E402
-from fivebar_jax import trajectories as tr  # noqa: E402
-from fivebar_jax.actuators import friction_torque  # noqa: E402
-from fivebar_jax.fused import fused_summary_rollout  # noqa: E402
-from fivebar_jax.plants.analytic import AnalyticPlant  # noqa: E402
-from fivebar_jax.rollout import rollout  # noqa: E402
+from fivebar_jax.model import closed_form as cf  # noqa: E402
+from fivebar_jax.control import ctc as ctl  # noqa: E402
+from fivebar_jax.control import trajectories as tr  # noqa: E402
+from fivebar_jax.model.friction import friction_torque  # noqa: E402
+from fivebar_jax.sim.fused import fused_summary_rollout  # noqa: E402
+from fivebar_jax.sim.plants.analytic import AnalyticPlant  # noqa: E402
+from fivebar_jax.sim.rollout import rollout  # noqa: E402
 
 PARAMS = fb.FiveBarParams.virtual_robot()
 GAINS = ctl.Gains.paper_hardware()
@@ -335,7 +335,7 @@ def main(argv=None):
             print(f"{name}: skipped ({result['peers'][name]['skipped']})", flush=True)
     if "mjx" in peers:
         try:
-            from fivebar_jax.plants.mjx import MJXPlant
+            from fivebar_jax.sim.plants.mjx import MJXPlant
 
             # MJX keeps its model in float64 when x64 is on: compare it with jax-f64
             makers["mjx"] = (lambda: jax_rollout_fn(f64, plant_factory=MJXPlant.create), f64,
@@ -344,7 +344,7 @@ def main(argv=None):
             result["peers"]["mjx"] = {"skipped": str(exc)}
     if "mujoco-c" in peers:
         try:
-            from fivebar_jax.plants.mujoco_c import MuJoCoCPlant
+            from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
 
             makers["mujoco-c"] = (lambda: jax_rollout_fn(f64, plant_factory=MuJoCoCPlant.create),
                                   f64, batches[: max(1, len(batches) - 2)])
@@ -484,7 +484,7 @@ def gradient_cost(dtype, path, batch, ticks, rounds=7):
 
 
 def plot(result, path):
-    from fivebar_jax.reporting import plt, save_figure
+    from fivebar_jax.plots.figure import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, rows in result["peers"].items():

@@ -26,8 +26,8 @@ def jax_peer(gain_path, ticks=4000, repeats=5):
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from fivebar_jax import control as ctl
-    from fivebar_jax import trajectories as tr
+    from fivebar_jax.control import ctc as ctl
+    from fivebar_jax.control import trajectories as tr
     from fivebar_jax.export import read_gain_file
 
     gf = read_gain_file(gain_path)
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-jax", action="store_true", help="skip the JAX peer")
     args = ap.parse_args(argv)
 
-    from fivebar_jax.atomic import write_json_atomic
+    from fivebar_jax.io.atomic import write_json_atomic
     from fivebar_jax.export import build_runtime, runtime_source_dir
 
     build_runtime(args.build_dir, build_type="Release")

@@ -36,10 +36,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fivebar_jax import control as ctl  # noqa: E402
-from fivebar_jax import stability as st  # noqa: E402
-from fivebar_jax import tuning as tu  # noqa: E402
-from fivebar_jax.params import FiveBarParams  # noqa: E402
+from fivebar_jax.control import ctc as ctl  # noqa: E402
+from fivebar_jax.control import stability as st  # noqa: E402
+from fivebar_jax.studies import tuning as tu  # noqa: E402
+from fivebar_jax.model.params import FiveBarParams  # noqa: E402
 
 
 def median_time(fn, repeats=5):

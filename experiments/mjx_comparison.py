@@ -36,16 +36,18 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fivebar_jax as fb  # noqa: E402
-from fivebar_jax import control as ctl  # noqa: E402
-from fivebar_jax import dynamics as dyn  # noqa: E402
-from fivebar_jax import kinematics as kin  # noqa: E402
-from fivebar_jax import trajectories as tr  # noqa: E402
-from fivebar_jax.plants import mjcf, projected  # noqa: E402
-from fivebar_jax.plants.analytic import AnalyticPlant  # noqa: E402
-from fivebar_jax.plants.mjx import MJXPlant  # noqa: E402
-from fivebar_jax.plants.mujoco_c import MuJoCoCPlant, rollout_mujoco_c  # noqa: E402
-from fivebar_jax.reporting import plt, progress, save_figure, write_summary  # noqa: E402
-from fivebar_jax.rollout import rollout  # noqa: E402
+from fivebar_jax.control import ctc as ctl  # noqa: E402
+from fivebar_jax.model import dynamics as dyn  # noqa: E402
+from fivebar_jax.model import kinematics as kin  # noqa: E402
+from fivebar_jax.control import trajectories as tr  # noqa: E402
+from fivebar_jax.sim.plants import mjcf, projected  # noqa: E402
+from fivebar_jax.sim.plants.analytic import AnalyticPlant  # noqa: E402
+from fivebar_jax.sim.plants.mjx import MJXPlant  # noqa: E402
+from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant, rollout_mujoco_c  # noqa: E402
+from fivebar_jax.plots.figure import plt, save_figure  # noqa: E402
+from fivebar_jax.progress import progress  # noqa: E402
+from fivebar_jax.io.summary_json import write_summary  # noqa: E402
+from fivebar_jax.sim.rollout import rollout  # noqa: E402
 
 GAINS = ctl.Gains.paper_simulation()
 CONFIG = ctl.ControllerConfig()

@@ -30,12 +30,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fivebar_jax as fb  # noqa: E402
-from fivebar_jax import control as ctl  # noqa: E402
-from fivebar_jax import plots  # noqa: E402
-from fivebar_jax import trajectories as tr  # noqa: E402
-from fivebar_jax.plants.analytic import AnalyticPlant  # noqa: E402
-from fivebar_jax.reporting import write_summary  # noqa: E402
-from fivebar_jax.rollout import rollout  # noqa: E402
+from fivebar_jax.control import ctc as ctl  # noqa: E402
+from fivebar_jax.plots import run_figures as plots  # noqa: E402
+from fivebar_jax.control import trajectories as tr  # noqa: E402
+from fivebar_jax.sim.plants.analytic import AnalyticPlant  # noqa: E402
+from fivebar_jax.io.summary_json import write_summary  # noqa: E402
+from fivebar_jax.sim.rollout import rollout  # noqa: E402
 
 PAPER_VALUES = {"max_joint_error_rad": 0.014, "max_velocity_error_rad_s": 0.008,
                 "max_abs_torque_Nm": 0.4}

@@ -11,7 +11,7 @@ limits, the model parameters the computed-torque law needs, provenance and a che
     [gains]        kp, kv, ki                (per joint: joint 2, joint 5)
     [limits]       max_velocity [rad/s], singularity_margin  (the runtime's safety monitors)
     [model]        lengths, mass, inertia, com_distance, com_angle, payload_mass, gravity,
-                   working_mode, assembly_mode           (fivebar_jax.params.FiveBarParams)
+                   working_mode, assembly_mode           (fivebar_jax.model.params.FiveBarParams)
     [actuators]    the ActuatorParams fields; torque_limit is where the controller saturates
     [checksum]     sha256 = SHA-256 of every byte before the "[checksum]" line
 
@@ -36,15 +36,10 @@ import tomllib
 
 import numpy as np
 
-from fivebar_jax.atomic import write_text_atomic
-from fivebar_jax.control import ControllerConfig, Gains
-from fivebar_jax.params import (
-    ActuatorParams,
-    FiveBarParams,
-    ParamsError,
-    params_from_dict,
-    params_to_dict,
-)
+from fivebar_jax.io.atomic import write_text_atomic
+from fivebar_jax.control.ctc import ControllerConfig, Gains
+from fivebar_jax.model.params import ActuatorParams, FiveBarParams, ParamsError
+from fivebar_jax.io.params_json import params_from_dict, params_to_dict
 
 SCHEMA = "fivebar-gains/1"
 PLANT_SCHEMA = "fivebar-plant/1"
@@ -170,7 +165,7 @@ _COMMENTS = {
              "kv kp > ki.",
     "limits": f"Safety monitors of the runtime: max_velocity [rad/s] (rating "
               f"{RATED_VELOCITY_RAD_S:.4g}),\nsingularity_margin [|sin| measure].",
-    "model": "The model the CTC law inverts (fivebar_jax.params.FiveBarParams).",
+    "model": "The model the CTC law inverts (fivebar_jax.model.params.FiveBarParams).",
     "actuators": f"Drive train; torque_limit [N m] is where the controller saturates "
                  f"(rating {RATED_TORQUE_NM} N m).",
 }

@@ -20,7 +20,7 @@ import subprocess
 
 import numpy as np
 
-from fivebar_jax.atomic import write_text_atomic
+from fivebar_jax.io.atomic import write_text_atomic
 from fivebar_jax.export.gainfile import ERROR_CODES, GainFileError
 
 EVAL_COLUMNS = ("theta2", "theta5", "omega2", "omega5", "theta2_ref", "theta5_ref",

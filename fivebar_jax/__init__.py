@@ -1,14 +1,8 @@
 """fivebar-jax: differentiable model, computed-torque control and tuning of the five-bar robot."""
 
-from fivebar_jax.params import (
-    ActuatorParams,
-    FiveBarParams,
-    ParamsError,
-    load_params,
-    save_params,
-    validate_params,
-)
-from fivebar_jax.kinematics import (
+from fivebar_jax.model.params import ActuatorParams, FiveBarParams, ParamsError, validate_params
+from fivebar_jax.io.params_json import load_params, save_params
+from fivebar_jax.model.kinematics import (
     KinematicsError,
     check_configuration,
     check_reachable,
@@ -21,8 +15,8 @@ from fivebar_jax.kinematics import (
     passive_rates,
     singularity_measures,
 )
-from fivebar_jax.dynamics import dynamics_terms, forward_dynamics, inverse_dynamics
-from fivebar_jax.actuators import friction_torque
+from fivebar_jax.model.dynamics import dynamics_terms, forward_dynamics, inverse_dynamics
+from fivebar_jax.model.friction import friction_torque
 
 __version__ = "0.1.0"
 

@@ -25,11 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fivebar_jax.actuators import friction_torque
-from fivebar_jax.control import ControllerConfig, Gains
-from fivebar_jax.params import FiveBarParams, params_from_dict
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.model.friction import friction_torque
+from fivebar_jax.control.ctc import ControllerConfig, Gains
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.io.params_json import params_from_dict
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 from fivebar_jax.identification import regressor as reg
 
 METHODS = ("ls", "wls", "lmi", "oe")

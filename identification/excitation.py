@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fivebar_jax import kinematics as kin
-from fivebar_jax import trajectories as tr
-from fivebar_jax.atomic import write_json_atomic, write_text_atomic
-from fivebar_jax.dynamics import inverse_dynamics
-from fivebar_jax.params import FiveBarParams
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.io.atomic import write_json_atomic, write_text_atomic
+from fivebar_jax.model.dynamics import inverse_dynamics
+from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.identification import regressor as reg
 
 REFERENCE_COLUMNS = ("t", "theta2_ref", "theta5_ref", "omega2_ref", "omega5_ref",
@@ -136,7 +136,7 @@ def write_reference(path, params: FiveBarParams, exc: Excitation, duration: floa
                     rate_hz: float = 1000.0) -> str:
     """Write the excitation sampled at the control rate as a reference CSV (columns
     ``REFERENCE_COLUMNS``) with a JSON sidecar of its coefficients; atomically."""
-    from fivebar_jax.logs import sidecar_path
+    from fivebar_jax.io.log_csv import sidecar_path
 
     t = tr.ticks(duration, rate_hz)
     traj = exc.trajectory(params, t)

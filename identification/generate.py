@@ -19,14 +19,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fivebar_jax import kinematics as kin
-from fivebar_jax import trajectories as tr
-from fivebar_jax.control import ControllerConfig, Gains
-from fivebar_jax.dynamics import inverse_dynamics
-from fivebar_jax.logs import write_log
-from fivebar_jax.params import FiveBarParams, _pytree_dataclass, params_to_dict, save_params
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.control.ctc import ControllerConfig, Gains
+from fivebar_jax.model.dynamics import inverse_dynamics
+from fivebar_jax.io.log_csv import write_log
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.struct import pytree_dataclass
+from fivebar_jax.io.params_json import params_to_dict, save_params
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 
 TORQUE_NOISE = 0.005  # N m, standard deviation of the motor torque noise
 CENTER_XY = (0.0775, 0.33)  # m, middle of the excitation region
@@ -62,7 +64,7 @@ def default_config(rate_hz: float = 1000.0) -> ControllerConfig:
     return ControllerConfig(rate_hz=rate_hz, quantize=True, velocity_cutoff_hz=50.0)
 
 
-@_pytree_dataclass
+@pytree_dataclass
 class NoisyActuator:
     """A plant whose applied torque is the command plus a per-tick noise sample.
 

@@ -1,4 +1,4 @@
-"""Read and validate logged runs (the CSV contract of ``fivebar_jax.logs``).
+"""Read and validate logged runs (the CSV contract of ``fivebar_jax.io.log_csv``).
 
 ``read_log(path, params)`` returns a ``Log`` or raises ``LogError`` with a one-line reason;
 ``validate_log`` returns every problem found, one line each. Checks: malformed CSV, missing or
@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fivebar_jax import kinematics as kin
-from fivebar_jax.logs import ALL_COLUMNS, REQUIRED_COLUMNS, sidecar_path, write_log  # noqa: F401
-from fivebar_jax.params import FiveBarParams
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.io.log_csv import ALL_COLUMNS, REQUIRED_COLUMNS, sidecar_path
+from fivebar_jax.model.params import FiveBarParams
 
 MIN_SAMPLES = 200  # fewer samples than this cannot excite 15 base parameters
 STRICT_TOLERANCE = 1e-3  # relative deviation of a time step allowed in strict mode

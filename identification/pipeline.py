@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from fivebar_jax.params import FiveBarParams, validate_params
+from fivebar_jax.model.params import FiveBarParams, validate_params
 from fivebar_jax.identification import estimators as est
 from fivebar_jax.identification import logio
 from fivebar_jax.identification import preprocess as pre

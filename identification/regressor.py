@@ -27,10 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from fivebar_jax import kinematics as kin
-from fivebar_jax.actuators import friction_torque
-from fivebar_jax.dynamics import inverse_dynamics
-from fivebar_jax.params import FiveBarParams
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.model.friction import friction_torque
+from fivebar_jax.model.dynamics import inverse_dynamics
+from fivebar_jax.model.params import FiveBarParams
 
 LINKS = (2, 3, 4, 5)
 JOINTS = (2, 5)

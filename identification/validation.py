@@ -69,7 +69,7 @@ def base_table(base, results: dict, std) -> list:
 
 
 def plot_torque(path, t, measured, predicted, title):
-    from fivebar_jax.reporting import plt, save_figure
+    from fivebar_jax.plots.figure import plt, save_figure
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
     for j, ax in enumerate(axes):
@@ -84,7 +84,7 @@ def plot_torque(path, t, measured, predicted, title):
 
 
 def plot_residuals(path, residual_by_joint):
-    from fivebar_jax.reporting import plt, save_figure
+    from fivebar_jax.plots.figure import plt, save_figure
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for j, r in enumerate(residual_by_joint):
@@ -98,7 +98,7 @@ def plot_residuals(path, residual_by_joint):
 
 def plot_parameters(path, base, results: dict, std):
     """Base-parameter estimates of each method relative to WLS, with 2-sigma bars."""
-    from fivebar_jax.reporting import plt, save_figure
+    from fivebar_jax.plots.figure import plt, save_figure
 
     ref = np.asarray(results.get("wls", next(iter(results.values()))))
     scale = np.where(np.abs(ref) > 0, np.abs(ref), 1.0)

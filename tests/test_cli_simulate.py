@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fivebar_jax import cli
-from fivebar_jax.params import params_to_dict, FiveBarParams
+from fivebar_jax.cli import main as cli
+from fivebar_jax.io.params_json import params_to_dict
+from fivebar_jax.model.params import FiveBarParams
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +74,7 @@ def test_simulate_refuses_bad_params_files(tmp_path, capsys, content, message):
 
 
 def test_console_script_help():
-    res = subprocess.run([sys.executable, "-m", "fivebar_jax.cli", "--help"],
+    res = subprocess.run([sys.executable, "-m", "fivebar_jax.cli.main", "--help"],
                          capture_output=True, text=True, check=True)
     assert "simulate" in res.stdout and "pipeline" in res.stdout
 
@@ -99,12 +100,13 @@ def test_paper_reproduction(tmp_path):
 
 def test_progress_bars_and_summaries_do_not_import_matplotlib(tmp_path):
     code = ("import sys\n"
-            "from fivebar_jax import montecarlo, tuning\n"
-            "from fivebar_jax.reporting import progress, write_summary\n"
+            "from fivebar_jax.studies import montecarlo, tuning\n"
+            "from fivebar_jax.progress import progress\n"
+            "from fivebar_jax.io.summary_json import write_summary\n"
             f"write_summary({str(tmp_path / 's.json')!r}, {{'a': 1}})\n"
             "list(progress(range(3), disable=True))\n"
             "assert 'matplotlib' not in sys.modules, 'matplotlib imported'\n"
-            "from fivebar_jax.reporting import plt\n"
+            "from fivebar_jax.plots.figure import plt\n"
             "assert plt.get_backend().lower() == 'agg'\n")
     subprocess.run([sys.executable, "-c", code], check=True)
     assert json.loads((tmp_path / "s.json").read_text()) == {"a": 1}

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import dynamics as dyn
-from fivebar_jax import kinematics as kin
-from fivebar_jax.actuators import friction_torque
-from fivebar_jax.plants.analytic import AnalyticPlant
+from fivebar_jax.model import dynamics as dyn
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.model.friction import friction_torque
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
 
 PAPER = fb.FiveBarParams.paper()
 
@@ -150,7 +150,7 @@ def test_inverse_dynamics_includes_friction_of_params():
 
 
 def test_reciprocal_has_the_derivatives_of_one_over_y():
-    from fivebar_jax import closed_form as cf
+    from fivebar_jax.model import closed_form as cf
     y = jnp.asarray(np.random.default_rng(2).uniform(0.2, 3.0, 50) * np.repeat([1, -1], 25))
     dy = jnp.asarray(np.random.default_rng(3).normal(size=50))
     want = jax.jvp(lambda v: 1.0 / v, (y,), (dy,))
@@ -166,7 +166,7 @@ def test_configuration_derivatives_equal_autodiff_of_its_formulas():
     """configuration's angle-space JVP against autodiff of the same formulas (the vector
     algebra of the loop closure), for angle, length and assembly-mode tangents, forward and
     reverse mode."""
-    from fivebar_jax import closed_form as cf
+    from fivebar_jax.model import closed_form as cf
     p = fb.FiveBarParams.virtual_robot()
     th, _ = kin.sample_states(p, 40, seed=6)
     t2, t5 = jnp.asarray(th[:, 0]), jnp.asarray(th[:, 1])
@@ -203,7 +203,7 @@ def test_configuration_from_given_directions_equals_it_from_the_angles():
     """The fused reverse pass passes the actuated links' stored directions (cos, sin) instead
     of evaluating them again: values, JVPs and gradients with respect to the angles and the
     lengths are those of the configuration of the angles alone."""
-    from fivebar_jax import closed_form as cf
+    from fivebar_jax.model import closed_form as cf
     p = fb.FiveBarParams.virtual_robot()
     th, _ = kin.sample_states(p, 30, seed=8)
     t2, t5 = jnp.asarray(th[:, 0]), jnp.asarray(th[:, 1])

@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import cli
-from fivebar_jax.control import ControllerConfig, Gains
+from fivebar_jax.cli import main as cli
+from fivebar_jax.control.ctc import ControllerConfig, Gains
 from fivebar_jax.export import gainfile as gfm
-from fivebar_jax.params import FiveBarParams, params_to_dict, save_params
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.io.params_json import params_to_dict, save_params
 
 RUNTIME = os.path.join(os.path.dirname(gfm.__file__), "runtime")
 CORPUS = os.path.join(RUNTIME, "tests", "corpus")

@@ -16,16 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import control as ctl
-from fivebar_jax import dynamics as dyn
-from fivebar_jax import kinematics as kin
-from fivebar_jax import rollout as ro
-from fivebar_jax import trajectories as tr
-from fivebar_jax.actuators import friction_torque
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.model import dynamics as dyn
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.sim import rollout as ro
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.model.friction import friction_torque
 from fivebar_jax.export import gainfile as gfm
 from fivebar_jax.export import runner
-from fivebar_jax.params import FiveBarParams
-from fivebar_jax.plants.analytic import AnalyticPlant
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
 
 SRC = runner.runtime_source_dir()
 VALID = SRC / "tests" / "data" / "valid_gains.toml"

@@ -9,12 +9,16 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import control as ctl
-from fivebar_jax import trajectories as tr
-from fivebar_jax.fused import (TRITON_PRIMITIVES, _extremum, fused_summary_rollout,
-                               round_half_even)
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.sim.fused import (
+    TRITON_PRIMITIVES,
+    _extremum,
+    fused_summary_rollout,
+    round_half_even,
+)
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 
 VIRTUAL = fb.FiveBarParams.virtual_robot()
 FIELDS = ("sse", "max_error", "sum_tau2", "max_tau", "saturated_ticks", "min_type1",

@@ -6,9 +6,9 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
-from fivebar_jax import cli
-from fivebar_jax import kinematics as kin
-from fivebar_jax import trajectories as tr
+from fivebar_jax.cli import main as cli
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.control import trajectories as tr
 from fivebar_jax.identification import excitation as exc
 from fivebar_jax.identification import generate as gen
 

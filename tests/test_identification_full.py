@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from fivebar_jax import cli, load_params
+from fivebar_jax import load_params
+from fivebar_jax.cli import main as cli
 from fivebar_jax.identification import generate as gen
 from fivebar_jax.identification import regressor as reg
 

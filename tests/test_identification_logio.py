@@ -7,10 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import cli, inverse_dynamics, inverse_kinematics
-from fivebar_jax import trajectories as tr
-from fivebar_jax.logs import write_log
-from fivebar_jax.params import params_to_dict
+from fivebar_jax import inverse_dynamics, inverse_kinematics
+from fivebar_jax.cli import main as cli
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.io.log_csv import write_log
+from fivebar_jax.io.params_json import params_to_dict
 from fivebar_jax.identification import generate as gen
 from fivebar_jax.identification import logio
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from fivebar_jax import inverse_dynamics, load_params
-from fivebar_jax import trajectories as tr
-from fivebar_jax.logs import write_log
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.io.log_csv import write_log
 from fivebar_jax.identification import generate as gen
 from fivebar_jax.identification import pipeline
 from fivebar_jax.identification import regressor as reg

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import kinematics as kin
-from fivebar_jax.params import WORKING_MODES
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.model.params import WORKING_MODES
 
 P = fb.FiveBarParams.paper()
 MARGIN = 0.1  # |sin| of both singularity measures kept above this in the random sets

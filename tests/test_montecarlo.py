@@ -8,13 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import cli
-from fivebar_jax import control as ctl
-from fivebar_jax import montecarlo as mc
-from fivebar_jax import trajectories as tr
-from fivebar_jax.params import FiveBarParams
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.cli import main as cli
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.studies import montecarlo as mc
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 
 TUNED = ctl.Gains(kp=jnp.full(2, 2500.0), kv=jnp.full(2, 100.0), ki=jnp.full(2, 1e4))
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import control as ctl
-from fivebar_jax import kinematics as kin
-from fivebar_jax import trajectories as tr
-from fivebar_jax.plants.mjx import MJXPlant, ReverseModeError
-from fivebar_jax.rollout import rollout
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.sim.plants.mjx import MJXPlant, ReverseModeError
+from fivebar_jax.sim.rollout import rollout
 
 TICKS, DT = 20, 1e-3
 SETTINGS = dict(integrator="Euler", timestep=5e-4)  # small graphs: fast compiles

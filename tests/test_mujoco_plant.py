@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import control as ctl
-from fivebar_jax import dynamics as dyn
-from fivebar_jax import kinematics as kin
-from fivebar_jax import trajectories as tr
-from fivebar_jax.plants import mjcf, projected
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.model import dynamics as dyn
+from fivebar_jax.model import kinematics as kin
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.sim.plants import mjcf, projected
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 
 
 def odd_robot():
@@ -226,7 +226,7 @@ def analytic_reference(frictionless_virtual, short_circle):
 
 def test_mjx_plant_closed_loop_matches_analytic(frictionless_virtual, short_circle,
                                                  analytic_reference):
-    from fivebar_jax.plants.mjx import MJXPlant
+    from fivebar_jax.sim.plants.mjx import MJXPlant
 
     p = frictionless_virtual
     traj, th0 = short_circle
@@ -246,7 +246,7 @@ def test_mjx_plant_closed_loop_matches_analytic(frictionless_virtual, short_circ
 
 
 def test_mjx_init_is_assembled(frictionless_virtual):
-    from fivebar_jax.plants.mjx import MJXPlant
+    from fivebar_jax.sim.plants.mjx import MJXPlant
 
     p = frictionless_virtual
     plant = MJXPlant.create(p, integrator="Euler", timestep=1e-3)
@@ -267,7 +267,7 @@ def test_mjx_init_is_assembled(frictionless_virtual):
 
 def test_mujoco_c_plant_closed_loop_matches_analytic(frictionless_virtual, short_circle,
                                                      analytic_reference):
-    from fivebar_jax.plants.mujoco_c import MuJoCoCPlant, rollout_mujoco_c
+    from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant, rollout_mujoco_c
 
     p = frictionless_virtual
     traj, th0 = short_circle
@@ -287,7 +287,7 @@ def test_mujoco_c_plant_closed_loop_matches_analytic(frictionless_virtual, short
 
 
 def test_mujoco_c_plant_needs_float64(frictionless_virtual):
-    from fivebar_jax.plants.mujoco_c import MuJoCoCPlant
+    from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
 
     jax.config.update("jax_enable_x64", False)
     try:
@@ -300,7 +300,7 @@ def test_mujoco_c_plant_needs_float64(frictionless_virtual):
 # ---- CLI -------------------------------------------------------------------------------------
 
 def test_export_mjcf_command(tmp_path, capsys):
-    from fivebar_jax import cli
+    from fivebar_jax.cli import main as cli
 
     params_path = tmp_path / "p.json"
     fb.save_params(odd_robot(), params_path)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax.params import ParamsError, params_to_dict
+from fivebar_jax.model.params import ParamsError
+from fivebar_jax.io.params_json import params_to_dict
 
 
 def test_paper_defaults():

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import fivebar_jax as fb
-from fivebar_jax import control as ctl
-from fivebar_jax import trajectories as tr
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout, tracking_loss
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.control import trajectories as tr
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout, tracking_loss
 
 PAPER = fb.FiveBarParams.paper()
 VIRTUAL = fb.FiveBarParams.virtual_robot()

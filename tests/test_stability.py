@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import stability as st
-from fivebar_jax.control import ControllerConfig, Gains
-from fivebar_jax.params import FiveBarParams
-from fivebar_jax.plants.analytic import AnalyticPlant
-from fivebar_jax.rollout import rollout
+from fivebar_jax.control import stability as st
+from fivebar_jax.control.ctc import ControllerConfig, Gains
+from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.rollout import rollout
 
 CONFIGS = [ControllerConfig(), ControllerConfig(velocity_cutoff_hz=80.0),
            ControllerConfig(delay_ticks=1), ControllerConfig(velocity_cutoff_hz=40.0,

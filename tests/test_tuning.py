@@ -11,13 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import cli
-from fivebar_jax import control as ctl
-from fivebar_jax import montecarlo as mc
-from fivebar_jax import stability as st
-from fivebar_jax import tuning as tu
-from fivebar_jax.actuators import friction_torque
-from fivebar_jax.params import FiveBarParams
+from fivebar_jax.cli import main as cli
+from fivebar_jax.control import ctc as ctl
+from fivebar_jax.studies import montecarlo as mc
+from fivebar_jax.control import stability as st
+from fivebar_jax.studies import tuning as tu
+from fivebar_jax.model.friction import friction_torque
+from fivebar_jax.model.params import FiveBarParams
 
 PERIODS = (3.0, 6.0)
 DURATION, RAMP = 0.4, 0.2  # s

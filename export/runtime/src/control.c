@@ -1,4 +1,4 @@
-/* The discrete CTC controller: fivebar_jax/control.py, operation for operation, plus the
+/* The discrete CTC controller: fivebar_jax/control/ctc.py, operation for operation, plus the
  * runtime's safety monitors (fb_controller_tick). No allocation, no I/O. */
 #include <math.h>
 #include <string.h>

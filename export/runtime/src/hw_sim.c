@@ -1,5 +1,5 @@
 /* Back end 1 of the hardware interface: the simulated robot. The plant (fb_plant, the same
- * integrator as fivebar_jax.plants.analytic.AnalyticPlant) holds the last torque written over
+ * integrator as fivebar_jax.sim.plants.analytic.AnalyticPlant) holds the last torque written over
  * the tick; the loop's advance() call integrates it. Readings are the plant's true angles: the
  * controller quantises them to encoder counts as on the robot. */
 #include <string.h>

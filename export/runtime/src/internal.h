@@ -1,6 +1,6 @@
 /* Internal entry points shared by the library's sources: the same computations as the public
  * functions, from the link directions computed once per tick (they only avoid recomputing
- * them; fivebar_jax/closed_form.py is the reference for every formula). */
+ * them; fivebar_jax/model/closed_form.py is the reference for every formula). */
 #ifndef FIVEBAR_INTERNAL_H
 #define FIVEBAR_INTERNAL_H
 

@@ -28,9 +28,10 @@ def valid_texts() -> tuple[str, str]:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from fivebar_jax.control import ControllerConfig, Gains
+    from fivebar_jax.control.ctc import ControllerConfig, Gains
     from fivebar_jax.export import gainfile as gfm
-    from fivebar_jax.params import FiveBarParams, params_to_dict
+    from fivebar_jax.model.params import FiveBarParams
+    from fivebar_jax.io.params_json import params_to_dict
 
     params = FiveBarParams.virtual_robot()
     gf = gfm.make_gain_file(params, Gains.paper_hardware(), ControllerConfig(),

@@ -1,8 +1,8 @@
 /*
  * fivebar: C99 runtime of the five-bar (2-RR) computed-torque controller.
  *
- * The same math as the JAX package fivebar_jax (closed_form.py, kinematics.py, dynamics.py,
- * actuators.py, control.py, plants/analytic.py, trajectories.circle), operation for operation,
+ * The same math as the JAX package fivebar_jax (model/closed_form.py, model/kinematics.py, model/dynamics.py,
+ * model/friction.py, control.py, sim/plants/analytic.py, trajectories.circle), operation for operation,
  * so that the parity tests can hold the two to 1e-12. SI units throughout; per-joint arrays are ordered
  * (joint 2, joint 5) = (theta2, theta5); per-link arrays (link 2, link 3, link 4, link 5).
  *
@@ -254,7 +254,7 @@ fb_fault fb_controller_tick(fb_controller *ctl, const double theta_reading[2], i
                             const double th_ref[2], const double w_ref[2],
                             const double a_ref[2], fb_tick_output *out);
 
-/* ---- Simulated plant (fivebar_jax.plants.analytic.AnalyticPlant) ---- */
+/* ---- Simulated plant (fivebar_jax.sim.plants.analytic.AnalyticPlant) ---- */
 typedef enum { FB_INTEGRATOR_RK4 = 0, FB_INTEGRATOR_EULER = 1 } fb_integrator;
 typedef struct {
     fb_model params;

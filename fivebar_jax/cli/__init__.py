@@ -1,0 +1,1 @@
+"""The ``fivebar`` command line: ``main`` maps names to one module per command."""

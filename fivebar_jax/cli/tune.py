@@ -1,0 +1,266 @@
+"""``fivebar tune``: tune the CTC gains Kp, Kv, Ki on closed-loop rollouts.
+
+    fivebar tune --params params.json --out gains.json [--model-params M] [--optimizer ...]
+
+The plant in the loop has the params of --params (identified friction and armature); the
+controller's model is --model-params (default: the same file). The controller runs exactly as
+the runtime will (rate, encoder quantisation, velocity estimate, delay): those settings are
+written to the gains JSON ("controller") for ``fivebar export``. Writes the gains JSON
+("kp", "kv", "ki", the loss, the trajectory set, the stability margins), and in the plots
+folder loss.png, tracking.png, error_by_period.png and summary.json.
+"""
+
+from __future__ import annotations
+
+import os
+
+from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+
+DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
+
+
+def add_arguments(p):
+    p.add_argument("--params", required=True,
+                   help="params JSON of the plant (what `fivebar identify` writes); "
+                        "'virtual' or 'paper' for the built-ins")
+    p.add_argument("--model-params", help="params JSON of the controller's model "
+                   "(default: --params; 'virtual' or 'paper' for the built-ins)")
+    p.add_argument("--out", required=True, help="gains JSON to write")
+    p.add_argument("--plots", help="folder for plots and summary.json "
+                   "(default: OUT without .json, plus _tune)")
+    p.add_argument("--optimizer", choices=("gauss-newton", "adam", "lbfgs"),
+                   default="gauss-newton")
+    p.add_argument("--steps", type=int, default=15,
+                   help="iterations (gauss-newton: Jacobians) (default %(default)s)")
+    p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate")
+    p.add_argument("--periods", type=float, nargs="+", default=list(DEFAULT_PERIODS),
+                   help="circle periods of the training set [s]")
+    p.add_argument("--encoder-phases", type=int, default=4,
+                   help="average the cost over this many sub-count offsets of the encoder "
+                        "grid (smooths the cost's quantisation roughness; costs that many "
+                        "times the rollouts; default %(default)s)")
+    p.add_argument("--duration", type=float, default=3.0,
+                   help="horizon of each training rollout [s] (default %(default)s)")
+    p.add_argument("--eval-duration", type=float, default=7.0,
+                   help="horizon of the before/after evaluation [s] (default %(default)s)")
+    p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
+    p.add_argument("--diameter", type=float, default=0.100, help="circle diameter [m]")
+    p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350),
+                   metavar=("X", "Y"), help="circle centre [m]")
+    add_controller_arguments(p, RUNTIME_DEFAULTS)
+    p.add_argument("--init", help="gains JSON to start from (default: the paper's hardware "
+                   "gains Kp=100, Kv=500, Ki=10)")
+    for name in ("kp", "kv", "ki"):
+        p.add_argument(f"--{name}-bounds", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                       help=f"bounds on {name}")
+    p.add_argument("--max-routh-ratio", type=float, default=None,
+                   help="largest ki / (kv kp) (shifted by the decay margin), in (0, 1)")
+    p.add_argument("--min-decay-rate", type=float, default=None,
+                   help="slowest allowed discrete mode [1/s] (default 0.01)")
+    p.add_argument("--w-tracking", type=float, default=1.0)
+    p.add_argument("--w-effort", type=float, default=0.1)
+    p.add_argument("--w-saturation", type=float, default=100.0)
+    p.add_argument("--w-integrator", type=float, default=0.01)
+    p.add_argument("--error", choices=("joint", "end_effector"), default="joint")
+    p.add_argument("--samples", type=int, default=0,
+                   help="robust tuning: plants sampled around --params (0: nominal only)")
+    p.add_argument("--uncertainty", help="JSON of montecarlo.Uncertainty fields for --samples")
+    p.add_argument("--risk", choices=("mean", "cvar"), default="mean")
+    p.add_argument("--cvar-alpha", type=float, default=0.8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
+
+
+
+
+
+
+def gain_bounds(args):
+    from fivebar_jax.control.stability import GainBounds
+
+    kw = {k: tuple(getattr(args, f"{k}_bounds")) for k in ("kp", "kv", "ki")
+          if getattr(args, f"{k}_bounds") is not None}
+    if args.max_routh_ratio is not None:
+        kw["max_routh_ratio"] = args.max_routh_ratio
+    return GainBounds(**kw)
+
+
+
+def plot_loss(path, history, title):
+    import numpy as np
+
+    from fivebar_jax.plots.figure import plt, save_figure
+
+    loss = np.array([h["loss"] for h in history], dtype=float)
+    loss[~np.isfinite(loss)] = np.nan
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.semilogy(loss, ".", ms=3, color="0.6", label="evaluated")
+    ax.semilogy(np.fmin.accumulate(np.where(np.isnan(loss), np.inf, loss)), "C0",
+                label="best so far")
+    ax.set(xlabel="cost evaluation", ylabel="loss", title=title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    return save_figure(fig, path)
+
+
+def plot_tracking(path, t, errors_before, errors_after, periods, floor):
+    """|theta_ref - theta| of each joint over time, initial vs tuned gains, per period."""
+    import numpy as np
+
+    from fivebar_jax.plots.figure import plt, save_figure
+
+    n = len(periods)
+    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        for j, ls in enumerate(("-", "--")):
+            ax.semilogy(t, np.abs(errors_before[i, :, j]) + 1e-9, ls, color="C3", lw=0.6,
+                        label=f"initial, joint {(2, 5)[j]}")
+            ax.semilogy(t, np.abs(errors_after[i, :, j]) + 1e-9, ls, color="C0", lw=0.6,
+                        label=f"tuned, joint {(2, 5)[j]}")
+        ax.axhline(floor, color="k", ls=":", lw=0.8, label="quantisation RMS")
+        ax.set(ylabel="|error| [rad]", title=f"circle period {periods[i]:g} s")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=3)
+    axes[-1, 0].set_xlabel("t [s]")
+    return save_figure(fig, path)
+
+
+def plot_error_by_period(path, periods, rms_before, rms_after, floor):
+    import numpy as np
+
+    from fivebar_jax.plots.figure import plt, save_figure
+
+    x = np.arange(len(periods))
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.bar(x - 0.2, rms_before, 0.4, color="C3", label="initial gains")
+    ax.bar(x + 0.2, rms_after, 0.4, color="C0", label="tuned gains")
+    ax.axhline(floor, color="k", ls=":", label="quantisation RMS q / sqrt(12)")
+    ax.set_yscale("log")
+    ax.set_xticks(x, [f"{p:g} s" for p in periods])
+    ax.set(xlabel="circle period", ylabel="RMS joint error [rad]",
+           title="Tracking before and after tuning")
+    ax.legend()
+    return save_figure(fig, path)
+
+
+def run(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from fivebar_jax.control import stability as st
+    from fivebar_jax.control import trajectories as tr
+    from fivebar_jax.studies import tuning as tu
+    from fivebar_jax.io.atomic import write_json_atomic
+    from fivebar_jax.cli.controller_options import runtime_controller
+    from fivebar_jax.control.ctc import Gains, quantization_rms
+    from fivebar_jax.io.gains_json import read_gains_json
+    from fivebar_jax.io.params_json import params_to_dict, resolve_params
+    from fivebar_jax.io.uncertainty_json import read_uncertainty
+    from fivebar_jax.io.summary_json import to_jsonable, write_summary
+
+    for name in ("duration", "eval_duration", "diameter"):
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0")
+    if not all(T > 0 for T in args.periods):
+        raise ValueError("--periods must all be > 0")
+    if args.steps < 0 or args.samples < 0:
+        raise ValueError("--steps and --samples must be >= 0")
+    plant_p = resolve_params(args.params, None)
+    model_p = resolve_params(args.model_params, plant_p)
+    config = runtime_controller(args)
+    bounds = gain_bounds(args)
+    min_decay = st.DEFAULT_MIN_DECAY_RATE if args.min_decay_rate is None else args.min_decay_rate
+    init = Gains.paper_hardware() if args.init is None else read_gains_json(args.init)[0]
+    weights = tu.LossWeights(tracking=args.w_tracking, effort=args.w_effort,
+                             saturation=args.w_saturation, integrator=args.w_integrator,
+                             error=args.error)
+    optimizer = args.optimizer
+    if args.risk == "cvar" and optimizer == "gauss-newton":
+        raise ValueError("--risk cvar needs --optimizer adam or lbfgs (Gauss-Newton minimises "
+                         "a mean of squares)")
+    circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
+    train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
+    train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
+    uncertainty = read_uncertainty(args.uncertainty) if args.samples else None
+
+    gains, report = tu.tune_gains(
+        plant_p, model_p, train, config=config, weights=weights, bounds=bounds, init=init,
+        steps=args.steps, optimizer=optimizer, learning_rate=args.lr,
+        uncertainty=uncertainty, n_samples=args.samples, risk=args.risk,
+        cvar_alpha=args.cvar_alpha, seed=args.seed, min_decay_rate=min_decay,
+        integrator=args.integrator, substeps=args.substeps)
+
+    # before / after on full circles (nominal plant)
+    evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, config.rate_hz,
+                                  **circle_kw)
+    before = tu.evaluate_gains(plant_p, model_p, init, evaluation, config, args.integrator,
+                               args.substeps)
+    after = tu.evaluate_gains(plant_p, model_p, gains, evaluation, config, args.integrator,
+                              args.substeps)
+    rms = lambda r: np.sqrt(np.mean(r["rms_error"] ** 2, axis=1))  # noqa: E731  both joints
+    floor = quantization_rms(model_p)
+
+    out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
+    os.makedirs(out_dir, exist_ok=True)
+    t = np.asarray(tr.ticks(args.eval_duration, config.rate_hz))
+    figures = [
+        plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
+                  f"fivebar tune ({optimizer})"),
+        plot_tracking(os.path.join(out_dir, "tracking.png"), t, before["error"],
+                      after["error"], args.periods, floor),
+        plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), args.periods,
+                             rms(before), rms(after), floor),
+    ]
+    trajectories = {"kind": "circle", "periods_s": list(args.periods),
+                    "duration_s": args.duration, "ramp_s": args.ramp,
+                    "diameter_m": args.diameter, "center_m": list(args.center),
+                    "rate_hz": config.rate_hz}
+    evaluation_summary = {
+        "duration_s": args.eval_duration, "periods_s": list(args.periods),
+        "rms_error_rad": {"initial": rms(before), "tuned": rms(after)},
+        "improvement": rms(before) / rms(after),
+        "max_error_rad": {"initial": before["max_error"].max(1),
+                          "tuned": after["max_error"].max(1)},
+        "max_abs_torque_Nm": {"initial": before["max_tau_cmd"].max(1),
+                              "tuned": after["max_tau_cmd"].max(1)},
+        "saturated_ticks": {"initial": before["saturated_ticks"].max(1),
+                            "tuned": after["saturated_ticks"].max(1)},
+        "quantisation_floor_rad": floor,
+        "tuned_over_floor": rms(after) / floor,
+    }
+    doc = {
+        **gains.to_dict(),
+        "loss": report["loss"], "initial_loss": report["initial_loss"],
+        "trajectories": trajectories,
+        "stability": report["stability"],
+        "controller": report["controller"],
+        "weights": report["weights"], "bounds": report["bounds"],
+        "optimizer": optimizer, "steps": args.steps,
+        "robust": {"samples": args.samples, "risk": args.risk, "cvar_alpha": args.cvar_alpha,
+                   "seed": args.seed,
+                   "uncertainty": uncertainty.to_dict() if uncertainty else None},
+        "initial_gains": report["initial_gains"],
+        "evaluation": evaluation_summary,
+        "source": {"params": args.params, "model_params": args.model_params or args.params,
+                   "model_params_values": params_to_dict(model_p)},
+    }
+    write_json_atomic(args.out, to_jsonable(doc))
+    summary = {k: v for k, v in report.items() if k != "history"}
+    summary.update(gains=gains.to_dict(), gains_file=args.out, figures=figures,
+                   evaluation=evaluation_summary, loss_history=[h["loss"] for h in
+                                                                report["history"]])
+    write_summary(os.path.join(out_dir, "summary.json"), summary)
+    g = gains.to_dict()
+    print(f"tuned ({optimizer}, {report['gradient_evaluations']} gradient / "
+          f"{report['forward_evaluations']} forward evaluations, {report['wall_s']:.1f} s): "
+          f"loss {report['initial_loss']:.4g} -> {report['loss']:.4g}")
+    print(f"  kp = {g['kp']}, kv = {g['kv']}, ki = {g['ki']}")
+    for T, b, a in zip(args.periods, rms(before), rms(after)):
+        print(f"  period {T:g} s: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
+    print(f"  spectral radius {report['stability']['spectral_radius']}, gain margin "
+          f"{report['stability']['gain_margin']}; wrote {args.out} and {out_dir}/")
+    return 0
+

@@ -1,0 +1,1 @@
+"""File formats: one module per format, each reading, writing and validating it."""

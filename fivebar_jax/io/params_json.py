@@ -1,0 +1,121 @@
+"""The params JSON (``fivebar-params/1``): what ``fivebar identify`` writes and every command
+reads. One reader and one writer; every problem is a ParamsError naming the file and field."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+
+from fivebar_jax.io.atomic import write_json_atomic
+from fivebar_jax.model.params import (
+    _ACTUATOR_FIELDS,
+    _ROBOT_SHAPES,
+    PAPER_ASSEMBLY_MODE,
+    PAPER_WORKING_MODE,
+    ActuatorParams,
+    FiveBarParams,
+    ParamsError,
+    validate_params,
+)
+
+SCHEMA = "fivebar-params/1"
+
+
+def params_to_dict(p: FiveBarParams) -> dict:
+    """JSON-ready dict (plain lists of floats) of ``p``."""
+    out = {"schema": SCHEMA}
+    for name in _ROBOT_SHAPES:
+        out[name] = np.asarray(getattr(p, name), dtype=float).tolist()
+    out["actuators"] = {n: np.asarray(getattr(p.actuators, n), dtype=float).tolist()
+                        for n in _ACTUATOR_FIELDS}
+    out["working_mode"] = list(p.working_mode)
+    out["assembly_mode"] = int(p.assembly_mode)
+    return out
+
+
+def params_from_dict(d: dict) -> FiveBarParams:
+    """Inverse of params_to_dict; unknown or missing keys raise ParamsError."""
+    if not isinstance(d, dict):
+        raise ParamsError("params: top level must be a JSON object")
+    if d.get("schema") != SCHEMA:
+        raise ParamsError(f"params: schema must be {SCHEMA!r}, got {d.get('schema')!r}")
+    expected = set(_ROBOT_SHAPES) | {"schema", "actuators", "working_mode", "assembly_mode",
+                                     "metadata"}
+    _check_keys("params", d, expected, optional={"working_mode", "assembly_mode", "metadata"})
+    act = d["actuators"]
+    if not isinstance(act, dict):
+        raise ParamsError("params.actuators: must be a JSON object")
+    _check_keys("params.actuators", act, set(_ACTUATOR_FIELDS), optional=set())
+
+    def arr(name, v):
+        try:
+            return jnp.asarray(np.asarray(v, dtype=float))
+        except (TypeError, ValueError) as exc:
+            raise ParamsError(f"params.{name}: not a number or list of numbers ({exc})") from None
+
+    p = FiveBarParams(
+        **{n: arr(n, d[n]) for n in _ROBOT_SHAPES},
+        actuators=ActuatorParams(**{n: arr(n, act[n]) for n in _ACTUATOR_FIELDS}),
+        working_mode=tuple(int(s) for s in d.get("working_mode", PAPER_WORKING_MODE)),
+        assembly_mode=int(d.get("assembly_mode", PAPER_ASSEMBLY_MODE)),
+    )
+    return validate_params(p)
+
+
+def _check_keys(where, d, expected, optional):
+    unknown = sorted(set(d) - expected)
+    if unknown:
+        raise ParamsError(f"{where}: unknown key(s) {unknown}")
+    missing = sorted(expected - set(optional) - set(d))
+    if missing:
+        raise ParamsError(f"{where}: missing key(s) {missing}")
+
+
+def load_params(path) -> FiveBarParams:
+    """Read params JSON (what ``fivebar identify`` writes); ParamsError on any problem."""
+    return load_params_and_bytes(path)[0]
+
+
+def load_params_and_bytes(path) -> tuple[FiveBarParams, bytes]:
+    """(params, the file's bytes) from one read (e.g. to hash exactly what was parsed)."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+        d = json.loads(raw)
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise ParamsError(f"{path}: malformed JSON: {exc.msg} at line {exc.lineno} "
+                          f"column {exc.colno}") from None
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f"{path}: not UTF-8 text ({exc.reason})") from None
+    try:
+        return params_from_dict(d), raw
+    except ParamsError as exc:
+        raise ParamsError(f"{path}: {exc}") from None
+
+
+def save_params(p: FiveBarParams, path, extra: dict | None = None) -> None:
+    """Validate ``p`` and write it as JSON atomically (temporary file, then rename).
+
+    ``extra`` entries (e.g. provenance) go under the key "metadata", which load_params ignores.
+    """
+    validate_params(p)
+    d = params_to_dict(p)
+    if extra:
+        d["metadata"] = extra
+    write_json_atomic(path, d)
+
+
+def resolve_params(spec, default):
+    """Params named on a command line: None -> ``default``, "paper" / "virtual" -> the
+    built-ins, anything else a params JSON path (``load_params``)."""
+    if spec is None:
+        return default
+    if spec == "paper":
+        return FiveBarParams.paper()
+    if spec == "virtual":
+        return FiveBarParams.virtual_robot()
+    return load_params(spec)

@@ -1,0 +1,1 @@
+"""The robot: parameters, closed-form kinematics and dynamics, friction (NumPy or JAX arrays)."""

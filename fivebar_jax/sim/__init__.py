@@ -1,0 +1,1 @@
+"""Closed-loop simulation: plants, the general rollout and the fused batched kernel."""

@@ -1,0 +1,1 @@
+"""Plants the rollout drives: analytic (JAX), MJX, MuJoCo C; MJCF generation."""

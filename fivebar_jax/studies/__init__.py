@@ -1,0 +1,1 @@
+"""Studies over many rollouts: gain tuning, Monte Carlo under uncertainty."""
