@@ -28,6 +28,7 @@ from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.struct import pytree_dataclass
 from fivebar_jax.io.params_json import params_to_dict, save_params
 from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.plants.drive import encoder_angle
 from fivebar_jax.sim.rollout import rollout
 
 TORQUE_NOISE = 0.005  # N m, standard deviation of the motor torque noise
@@ -83,6 +84,9 @@ class NoisyActuator:
 
     def observe(self, state):
         return self.inner.observe(state[0])
+
+    def encoder_angle(self, state):
+        return encoder_angle(self.inner, state[0])
 
     def step(self, state, tau, dt):
         inner, k = state

@@ -59,8 +59,10 @@ def test_uncertain_plant_adds_noise_and_one_tick_of_delay(robot):
     ref_state = inner.init(th0, jnp.zeros(2))
     applied = [jnp.zeros(2)] + taus[:-1]  # late by one tick
     for k, (tau, late) in enumerate(zip(taus, applied)):
-        theta, _ = plant.observe(s)
-        np.testing.assert_allclose(theta, inner.observe(ref_state)[0] + noise[k], rtol=1e-14)
+        reading = plant.encoder_angle(s)
+        np.testing.assert_allclose(reading, inner.observe(ref_state)[0] + noise[k], rtol=1e-14)
+        np.testing.assert_allclose(plant.observe(s)[0], inner.observe(ref_state)[0],
+                                   rtol=1e-14)  # the link itself is not noisy
         s = plant.step(s, tau, 1e-3)
         ref_state = inner.step(ref_state, late, 1e-3)
     np.testing.assert_allclose(s[0][0], ref_state[0], rtol=1e-14)
@@ -80,10 +82,11 @@ def test_metrics_use_the_true_angle_under_sensor_noise(robot, reference):
     m = jax.jit(mc.rollout_metrics)(setup, key)
     plant = mc.sampled_plant(setup, key)
     trace, _ = jax.jit(lambda p: rollout(p, robot, TUNED, reference))(plant)
-    err = np.asarray(reference[0] - (trace.theta - plant.noise))
+    np.testing.assert_allclose(trace.theta_encoder - trace.theta, plant.noise, atol=1e-15)
+    err = np.asarray(reference[0] - trace.theta)
     assert float(m["rms_error"]) == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-10)
     assert float(m["max_error"]) == pytest.approx(np.abs(err).max(), rel=1e-10)
-    noisy = np.asarray(reference[0] - trace.theta)
+    noisy = np.asarray(reference[0] - trace.theta_encoder)
     assert abs(np.sqrt(np.mean(noisy**2)) - float(m["rms_error"])) > 1e-7
 
 

@@ -186,7 +186,7 @@ def _check_against_central_differences(f, x0, grad, rel_step=1e-4):
 
             def at(delta):
                 new = list(leaves)
-                new[k] = leaf.at[j].add(delta)
+                new[k] = jnp.asarray(leaf).at[j].add(delta)
                 return f(jax.tree_util.tree_unflatten(treedef, new))
 
             fd = (at(eps) - at(-eps)) / (2 * eps)

@@ -61,19 +61,35 @@ def add_arguments(p):
     p.add_argument("--w-effort", type=float, default=0.1)
     p.add_argument("--w-saturation", type=float, default=100.0)
     p.add_argument("--w-integrator", type=float, default=0.01)
+    p.add_argument("--w-chatter", type=float, default=10.0,
+                   help="weight of the tick-to-tick torque change (chatter) term")
+    p.add_argument("--w-margin", type=float, default=1000.0,
+                   help="weight of the penalty on gain and phase margins below their minimum")
     p.add_argument("--error", choices=("joint", "end_effector"), default="joint")
+    p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
+                   help="drive effects the gains must be safe for: 'conservative' ranges "
+                        "(latency up to half a tick, current loop up to 0.2 ms, a gearhead "
+                        "of 2,000-10,000 N m/rad with up to 0.2 deg backlash), 'given' (the "
+                        "params' drive section only), 'auto' (default: conservative when the "
+                        "params have no drive section, i.e. the drive was not measured)")
+    p.add_argument("--margin-samples", type=int, default=32,
+                   help="plants drawn from the ranges whose linearised loops must keep the "
+                        "margins (besides the nominal one; default %(default)s)")
+    p.add_argument("--min-gain-margin", type=float, default=2.0,
+                   help="smallest gain margin of every joint loop (default %(default)s)")
+    p.add_argument("--min-phase-margin", type=float, default=40.0,
+                   help="smallest phase margin [deg] (default %(default)s)")
+    p.add_argument("--allow-saturation", action="store_true",
+                   help="accept gains that saturate the motors on the training set")
     p.add_argument("--samples", type=int, default=0,
-                   help="robust tuning: plants sampled around --params (0: nominal only)")
+                   help="robust tuning: plants sampled around --params in the rollouts "
+                        "(0: the nominal plant only; the margins use --margin-samples)")
     p.add_argument("--uncertainty", help="JSON of montecarlo.Uncertainty fields for --samples")
-    p.add_argument("--risk", choices=("mean", "cvar"), default="mean")
+    p.add_argument("--risk", choices=("mean", "cvar", "worst"), default="mean")
     p.add_argument("--cvar-alpha", type=float, default=0.8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
     p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
-
-
-
-
 
 
 def gain_bounds(args):
@@ -86,64 +102,6 @@ def gain_bounds(args):
     return GainBounds(**kw)
 
 
-
-def plot_loss(path, history, title):
-    import numpy as np
-
-    from fivebar_jax.plots.figure import plt, save_figure
-
-    loss = np.array([h["loss"] for h in history], dtype=float)
-    loss[~np.isfinite(loss)] = np.nan
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.semilogy(loss, ".", ms=3, color="0.6", label="evaluated")
-    ax.semilogy(np.fmin.accumulate(np.where(np.isnan(loss), np.inf, loss)), "C0",
-                label="best so far")
-    ax.set(xlabel="cost evaluation", ylabel="loss", title=title)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend()
-    return save_figure(fig, path)
-
-
-def plot_tracking(path, t, errors_before, errors_after, periods, floor):
-    """|theta_ref - theta| of each joint over time, initial vs tuned gains, per period."""
-    import numpy as np
-
-    from fivebar_jax.plots.figure import plt, save_figure
-
-    n = len(periods)
-    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
-    for i, ax in enumerate(axes[:, 0]):
-        for j, ls in enumerate(("-", "--")):
-            ax.semilogy(t, np.abs(errors_before[i, :, j]) + 1e-9, ls, color="C3", lw=0.6,
-                        label=f"initial, joint {(2, 5)[j]}")
-            ax.semilogy(t, np.abs(errors_after[i, :, j]) + 1e-9, ls, color="C0", lw=0.6,
-                        label=f"tuned, joint {(2, 5)[j]}")
-        ax.axhline(floor, color="k", ls=":", lw=0.8, label="quantisation RMS")
-        ax.set(ylabel="|error| [rad]", title=f"circle period {periods[i]:g} s")
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=3)
-    axes[-1, 0].set_xlabel("t [s]")
-    return save_figure(fig, path)
-
-
-def plot_error_by_period(path, periods, rms_before, rms_after, floor):
-    import numpy as np
-
-    from fivebar_jax.plots.figure import plt, save_figure
-
-    x = np.arange(len(periods))
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.bar(x - 0.2, rms_before, 0.4, color="C3", label="initial gains")
-    ax.bar(x + 0.2, rms_after, 0.4, color="C0", label="tuned gains")
-    ax.axhline(floor, color="k", ls=":", label="quantisation RMS q / sqrt(12)")
-    ax.set_yscale("log")
-    ax.set_xticks(x, [f"{p:g} s" for p in periods])
-    ax.set(xlabel="circle period", ylabel="RMS joint error [rad]",
-           title="Tracking before and after tuning")
-    ax.legend()
-    return save_figure(fig, path)
-
-
 def run(args) -> int:
     import jax
 
@@ -151,6 +109,7 @@ def run(args) -> int:
     import numpy as np
 
     from fivebar_jax.control import stability as st
+    from fivebar_jax.plots import tuning as figs
     from fivebar_jax.control import trajectories as tr
     from fivebar_jax.studies import tuning as tu
     from fivebar_jax.io.atomic import write_json_atomic
@@ -176,22 +135,29 @@ def run(args) -> int:
     init = Gains.paper_hardware() if args.init is None else read_gains_json(args.init)[0]
     weights = tu.LossWeights(tracking=args.w_tracking, effort=args.w_effort,
                              saturation=args.w_saturation, integrator=args.w_integrator,
-                             error=args.error)
+                             chatter=args.w_chatter, margin=args.w_margin, error=args.error)
     optimizer = args.optimizer
-    if args.risk == "cvar" and optimizer == "gauss-newton":
-        raise ValueError("--risk cvar needs --optimizer adam or lbfgs (Gauss-Newton minimises "
-                         "a mean of squares)")
+    if args.risk != "mean" and optimizer == "gauss-newton":
+        raise ValueError(f"--risk {args.risk} needs --optimizer adam or lbfgs (Gauss-Newton "
+                         "minimises a mean of squares)")
+    if args.margin_samples < 0:
+        raise ValueError("--margin-samples must be >= 0")
     circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
     train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
     train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
-    uncertainty = read_uncertainty(args.uncertainty) if args.samples else None
+    uncertainty = read_uncertainty(args.uncertainty)
+    uncertainty = tu.drive_ranges(plant_p, uncertainty, args.drive, config)
+    margin_drives = tu.linearised_drives(plant_p, model_p, train, uncertainty,
+                                         args.margin_samples, args.seed)
 
     gains, report = tu.tune_gains(
         plant_p, model_p, train, config=config, weights=weights, bounds=bounds, init=init,
         steps=args.steps, optimizer=optimizer, learning_rate=args.lr,
         uncertainty=uncertainty, n_samples=args.samples, risk=args.risk,
         cvar_alpha=args.cvar_alpha, seed=args.seed, min_decay_rate=min_decay,
-        integrator=args.integrator, substeps=args.substeps)
+        integrator=args.integrator, substeps=args.substeps, margin_drives=margin_drives,
+        min_gain_margin=args.min_gain_margin, min_phase_margin_deg=args.min_phase_margin,
+        allow_saturation=args.allow_saturation)
 
     # before / after on full circles (nominal plant)
     evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, config.rate_hz,
@@ -200,18 +166,22 @@ def run(args) -> int:
                                args.substeps)
     after = tu.evaluate_gains(plant_p, model_p, gains, evaluation, config, args.integrator,
                               args.substeps)
-    rms = lambda r: np.sqrt(np.mean(r["rms_error"] ** 2, axis=1))  # noqa: E731  both joints
+    def rms_of(r, key):  # both joints
+        return np.sqrt(np.mean(r[key] ** 2, axis=1))
+
+    def rms(r):
+        return rms_of(r, "rms_error")
     floor = quantization_rms(model_p)
 
     out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
     os.makedirs(out_dir, exist_ok=True)
     t = np.asarray(tr.ticks(args.eval_duration, config.rate_hz))
     figures = [
-        plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
+        figs.plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
                   f"fivebar tune ({optimizer})"),
-        plot_tracking(os.path.join(out_dir, "tracking.png"), t, before["error"],
+        figs.plot_tracking(os.path.join(out_dir, "tracking.png"), t, before["error"],
                       after["error"], args.periods, floor),
-        plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), args.periods,
+        figs.plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), args.periods,
                              rms(before), rms(after), floor),
     ]
     trajectories = {"kind": "circle", "periods_s": list(args.periods),
@@ -228,6 +198,13 @@ def run(args) -> int:
                               "tuned": after["max_tau_cmd"].max(1)},
         "saturated_ticks": {"initial": before["saturated_ticks"].max(1),
                             "tuned": after["saturated_ticks"].max(1)},
+        "saturated_fraction": {"initial": before["saturated_fraction"].max(1),
+                               "tuned": after["saturated_fraction"].max(1)},
+        "rms_error_motor_rad": {"initial": rms_of(before, "rms_error_encoder"),
+                                "tuned": rms_of(after, "rms_error_encoder")},
+        "chatter_rms_dtau_Nm": {"initial": rms_of(before, "chatter"),
+                                "tuned": rms_of(after, "chatter")},
+        "margins": {"tuned": report["margins"]},
         "quantisation_floor_rad": floor,
         "tuned_over_floor": rms(after) / floor,
     }
@@ -240,8 +217,12 @@ def run(args) -> int:
         "weights": report["weights"], "bounds": report["bounds"],
         "optimizer": optimizer, "steps": args.steps,
         "robust": {"samples": args.samples, "risk": args.risk, "cvar_alpha": args.cvar_alpha,
-                   "seed": args.seed,
-                   "uncertainty": uncertainty.to_dict() if uncertainty else None},
+                   "seed": args.seed, "drive": args.drive,
+                   "margin_samples": args.margin_samples,
+                   "uncertainty": uncertainty.to_dict()},
+        "constraints_met": report["constraints_met"],
+        "margins": report["margins"],
+        "active_bounds": report["active_bounds"],
         "initial_gains": report["initial_gains"],
         "evaluation": evaluation_summary,
         "source": {"params": args.params, "model_params": args.model_params or args.params,
@@ -257,10 +238,24 @@ def run(args) -> int:
     print(f"tuned ({optimizer}, {report['gradient_evaluations']} gradient / "
           f"{report['forward_evaluations']} forward evaluations, {report['wall_s']:.1f} s): "
           f"loss {report['initial_loss']:.4g} -> {report['loss']:.4g}")
-    print(f"  kp = {g['kp']}, kv = {g['kv']}, ki = {g['ki']}")
+    print(f"  kp = {_fmt(g['kp'])}, kv = {_fmt(g['kv'])}, ki = {_fmt(g['ki'])}")
+    m = report["margins"]
+    print(f"  worst over {m['plants']} plants' loops: gain margin {_fmt(m['gain_margin'])}, "
+          f"phase margin {_fmt(m['phase_margin_deg'])} deg, delay margin "
+          f"{_fmt([1e3 * x for x in m['delay_margin_s']])} ms")
+    if report["active_bounds"]:
+        print(f"  warning: gains on a bound of the search box: "
+              f"{', '.join(report['active_bounds'])} (widen --kp/--kv/--ki-bounds)")
+    if not report["constraints_met"]:
+        print("  warning: no iterate met the constraints (margins, no saturation); these are "
+              "the best stable gains: do not load them before checking the margins")
     for T, b, a in zip(args.periods, rms(before), rms(after)):
         print(f"  period {T:g} s: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
-    print(f"  spectral radius {report['stability']['spectral_radius']}, gain margin "
-          f"{report['stability']['gain_margin']}; wrote {args.out} and {out_dir}/")
+    print(f"  wrote {args.out} and {out_dir}/")
     return 0
+
+
+def _fmt(values) -> str:
+    """Numbers to 4 significant digits: [4.666e+04, 3.815e+04]."""
+    return "[" + ", ".join(f"{float(v):.4g}" for v in values) + "]"
 

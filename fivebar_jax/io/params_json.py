@@ -5,10 +5,16 @@ from __future__ import annotations
 
 import json
 
-import jax.numpy as jnp
 import numpy as np
 
 from fivebar_jax.io.atomic import write_json_atomic
+from fivebar_jax.model.drive import (
+    DRIVE_FIELDS,
+    ENCODER_SIDES,
+    TRANSMISSIONS,
+    DriveParams,
+    is_ideal,
+)
 from fivebar_jax.model.params import (
     _ACTUATOR_FIELDS,
     _ROBOT_SHAPES,
@@ -30,9 +36,45 @@ def params_to_dict(p: FiveBarParams) -> dict:
         out[name] = np.asarray(getattr(p, name), dtype=float).tolist()
     out["actuators"] = {n: np.asarray(getattr(p.actuators, n), dtype=float).tolist()
                         for n in _ACTUATOR_FIELDS}
+    if not is_ideal(p.drive):  # files of robots with the ideal drive stay as they were
+        out["drive"] = drive_to_dict(p.drive)
     out["working_mode"] = list(p.working_mode)
     out["assembly_mode"] = int(p.assembly_mode)
     return out
+
+
+def drive_to_dict(d: DriveParams) -> dict:
+    """JSON-ready dict of a DriveParams (numbers as lists, the settings as strings)."""
+    out = {n: np.asarray(getattr(d, n), dtype=float).tolist() for n in DRIVE_FIELDS}
+    out.update(transmission=d.transmission, encoder=d.encoder)
+    return out
+
+
+def drive_from_dict(d, where="params.drive") -> DriveParams:
+    """Inverse of drive_to_dict; every key optional (the ideal drive's value), strict types."""
+    if not isinstance(d, dict):
+        raise ParamsError(f"{where}: must be a JSON object")
+    _check_keys(where, d, set(DRIVE_FIELDS) | {"transmission", "encoder"},
+                optional=set(DRIVE_FIELDS) | {"transmission", "encoder"})
+    values = {}
+    for name in DRIVE_FIELDS:
+        if name in d:
+            values[name] = _numbers(f"{where}.{name}", d[name])
+    for name, choices in (("transmission", TRANSMISSIONS), ("encoder", ENCODER_SIDES)):
+        if name in d:
+            if d[name] not in choices:
+                raise ParamsError(f"{where}.{name}: expected one of {list(choices)}, "
+                                  f"got {d[name]!r}")
+            values[name] = d[name]
+    return DriveParams(**values)
+
+
+def _numbers(where, v):
+    """float64 array of a JSON number or list of numbers (booleans and strings refused)."""
+    flat = v if isinstance(v, list) else [v]
+    if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
+        raise ParamsError(f"{where}: expected a number or a list of numbers, got {v!r}")
+    return np.asarray(v, dtype=np.float64)
 
 
 def params_from_dict(d: dict) -> FiveBarParams:
@@ -41,9 +83,10 @@ def params_from_dict(d: dict) -> FiveBarParams:
         raise ParamsError("params: top level must be a JSON object")
     if d.get("schema") != SCHEMA:
         raise ParamsError(f"params: schema must be {SCHEMA!r}, got {d.get('schema')!r}")
-    expected = set(_ROBOT_SHAPES) | {"schema", "actuators", "working_mode", "assembly_mode",
-                                     "metadata"}
-    _check_keys("params", d, expected, optional={"working_mode", "assembly_mode", "metadata"})
+    expected = set(_ROBOT_SHAPES) | {"schema", "actuators", "drive", "working_mode",
+                                     "assembly_mode", "metadata"}
+    _check_keys("params", d, expected,
+                optional={"drive", "working_mode", "assembly_mode", "metadata"})
     act = d["actuators"]
     if not isinstance(act, dict):
         raise ParamsError("params.actuators: must be a JSON object")
@@ -51,13 +94,14 @@ def params_from_dict(d: dict) -> FiveBarParams:
 
     def arr(name, v):
         try:
-            return jnp.asarray(np.asarray(v, dtype=float))
+            return np.asarray(v, dtype=np.float64)  # as given; JAX casts where used
         except (TypeError, ValueError) as exc:
             raise ParamsError(f"params.{name}: not a number or list of numbers ({exc})") from None
 
     p = FiveBarParams(
         **{n: arr(n, d[n]) for n in _ROBOT_SHAPES},
         actuators=ActuatorParams(**{n: arr(n, act[n]) for n in _ACTUATOR_FIELDS}),
+        drive=drive_from_dict(d["drive"]) if "drive" in d else DriveParams.ideal(),
         working_mode=tuple(int(s) for s in d.get("working_mode", PAPER_WORKING_MODE)),
         assembly_mode=int(d.get("assembly_mode", PAPER_ASSEMBLY_MODE)),
     )

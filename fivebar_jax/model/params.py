@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fivebar_jax.model.drive import DriveParams, validate_drive
 from fivebar_jax.struct import pytree_dataclass, static_field
 
 # Working mode: the sign of cross(P - base, knee - base) for leg 2 (base B, knee C) and for
@@ -78,7 +79,8 @@ class FiveBarParams:
     lengths (5,) [m] = (L1..L5); per link (2, 3, 4, 5): mass (4,) [kg], inertia (4,) [kg m^2,
     Izz about the centre of mass], com_distance (4,) [m, from the proximal joint along the
     link], com_angle (4,) [rad, beta_i, offset of the centre of mass from the link axis];
-    payload_mass [kg, point mass at P]; gravity (2,) [m/s^2]; actuators: ActuatorParams.
+    payload_mass [kg, point mass at P]; gravity (2,) [m/s^2]; actuators: ActuatorParams;
+    drive: DriveParams (latency, current loop, transmission; default the ideal drive).
     """
 
     lengths: Any
@@ -89,33 +91,37 @@ class FiveBarParams:
     payload_mass: Any
     gravity: Any
     actuators: ActuatorParams
+    drive: DriveParams = dataclasses.field(default_factory=DriveParams.ideal)
     working_mode: tuple = static_field(PAPER_WORKING_MODE)
     assembly_mode: int = static_field(PAPER_ASSEMBLY_MODE)
 
     @staticmethod
     def paper() -> "FiveBarParams":
-        """The paper's robot (Tables 1 and 2, gravity -9.8 m/s^2 along y), no friction/armature."""
+        """The paper's robot (Tables 1 and 2, gravity -9.8 m/s^2 along y), no friction/armature.
+
+        The leaves are float64 NumPy arrays holding the values as written; JAX casts them to
+        its precision where they are used (so saving writes 0.15, not its float32 rounding)."""
         n = 66.0
         return FiveBarParams(
-            lengths=jnp.array([0.200, 0.150, 0.300, 0.300, 0.150]),
-            mass=jnp.array([0.079, 0.196, 0.194, 0.079]),
-            inertia=jnp.array([186.95e-6, 1589.29e-6, 1517.91e-6, 186.95e-6]),
-            com_distance=jnp.array([0.08043, 0.12492, 0.12284, 0.08043]),
-            com_angle=jnp.zeros(4),
-            payload_mass=jnp.array(0.0),
-            gravity=jnp.array([0.0, -9.8]),
+            lengths=np.array([0.200, 0.150, 0.300, 0.300, 0.150]),
+            mass=np.array([0.079, 0.196, 0.194, 0.079]),
+            inertia=np.array([186.95e-6, 1589.29e-6, 1517.91e-6, 186.95e-6]),
+            com_distance=np.array([0.08043, 0.12492, 0.12284, 0.08043]),
+            com_angle=np.zeros(4),
+            payload_mass=np.array(0.0),
+            gravity=np.array([0.0, -9.8]),
             actuators=ActuatorParams(
-                gear_ratio=jnp.full(2, n),
-                efficiency=jnp.full(2, 0.5),
-                torque_constant=jnp.full(2, 25.9e-3),
-                torque_limit=jnp.full(2, 1.7),
-                encoder_counts=jnp.full(2, 2000.0 * n),
-                armature=jnp.zeros(2),
-                viscous=jnp.zeros(2),
-                coulomb=jnp.zeros(2),
-                stribeck_static=jnp.zeros(2),
-                stribeck_velocity=jnp.full(2, 0.05),
-                coulomb_smoothing=jnp.full(2, 0.01),
+                gear_ratio=np.full(2, n),
+                efficiency=np.full(2, 0.5),
+                torque_constant=np.full(2, 25.9e-3),
+                torque_limit=np.full(2, 1.7),
+                encoder_counts=np.full(2, 2000.0 * n),
+                armature=np.zeros(2),
+                viscous=np.zeros(2),
+                coulomb=np.zeros(2),
+                stribeck_static=np.zeros(2),
+                stribeck_velocity=np.full(2, 0.05),
+                coulomb_smoothing=np.full(2, 0.01),
             ),
         )
 
@@ -133,9 +139,9 @@ class FiveBarParams:
         a = p.actuators
         return p.replace(
             actuators=a.replace(
-                armature=jnp.full(2, rotor * 66.0**2),
-                viscous=jnp.array([0.020, 0.024]),
-                coulomb=jnp.array([0.040, 0.035]),
+                armature=np.full(2, rotor * 66.0**2),
+                viscous=np.array([0.020, 0.024]),
+                coulomb=np.array([0.040, 0.035]),
             )
         )
 
@@ -197,6 +203,13 @@ def validate_params(p: FiveBarParams) -> FiveBarParams:
     if tuple(p.working_mode) not in WORKING_MODES:
         raise ParamsError(f"params.working_mode: expected one of {WORKING_MODES}, "
                           f"got {p.working_mode}")
+    try:
+        validate_drive(p.drive)
+    except ValueError as exc:
+        raise ParamsError(f"params.{exc}") from None
+    if p.drive.compliant and np.any(np.asarray(p.actuators.armature, dtype=float) <= 0):
+        raise ParamsError("params.armature: a compliant transmission needs the rotor's "
+                          "inertia (armature > 0)")
     if p.assembly_mode not in (-1, 1):
         raise ParamsError(f"params.assembly_mode: expected -1 or 1, got {p.assembly_mode}")
     return p

@@ -31,6 +31,12 @@ from fivebar_jax.control import trajectories as tr
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.struct import pytree_dataclass, static_field
 from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.plants.drive import (
+    DrivePlant,
+    LatencyPlant,
+    _concretely_zero,
+    encoder_angle,
+)
 
 PERCENTILES = (5, 50, 95, 99)
 
@@ -44,6 +50,13 @@ class Uncertainty:
     deviation of white Gaussian noise added to each encoder reading before it is counted
     [counts]; delay_probability: chance that the real system applies each torque one tick
     later than the controller expects.
+
+    The drive (``model.drive``), each None (keep the nominal's) or (low, high): latency [s]
+    and current_time_constant [s] uniform; stiffness [N m/rad] log-uniform, damping
+    [N m s/rad] and backlash [rad] uniform, per joint. Sampling stiffness, damping or backlash
+    gives every plant a compliant transmission (the nominal's encoder side).
+    ``conservative_drive`` fills the ranges a robot whose drive was not measured should be
+    safe for.
     """
 
     mass: float = 0.05
@@ -55,8 +68,14 @@ class Uncertainty:
     payload_mass: tuple = (0.0, 0.05)
     sensor_noise_counts: float = 0.0
     delay_probability: float = 0.0
+    latency: tuple | None = None
+    current_time_constant: tuple | None = None
+    stiffness: tuple | None = None
+    damping: tuple | None = None
+    backlash: tuple | None = None
 
     _RELATIVE = ("mass", "inertia", "com_distance", "armature", "viscous", "coulomb")
+    _DRIVE = ("latency", "current_time_constant", "stiffness", "damping", "backlash")
 
     def __post_init__(self):
         for name in self._RELATIVE:
@@ -71,6 +90,39 @@ class Uncertainty:
             raise ValueError("Uncertainty.sensor_noise_counts must be >= 0")
         if not 0 <= self.delay_probability <= 1:
             raise ValueError("Uncertainty.delay_probability must be in [0, 1]")
+        for name in self._DRIVE:
+            r = getattr(self, name)
+            if r is None:
+                continue
+            r = tuple(float(x) for x in r)
+            object.__setattr__(self, name, r)
+            if not (len(r) == 2 and 0 <= r[0] <= r[1] and math.isfinite(r[1])):
+                raise ValueError(f"Uncertainty.{name}: need (low, high) with 0 <= low <= high, "
+                                 f"got {r}")
+        if self.stiffness is not None and self.stiffness[0] <= 0:
+            raise ValueError("Uncertainty.stiffness: the low end must be > 0")
+
+    @property
+    def samples_drive(self) -> bool:
+        """Whether any drive quantity is sampled."""
+        return any(getattr(self, n) is not None for n in self._DRIVE)
+
+    @property
+    def samples_transmission(self) -> bool:
+        return any(getattr(self, n) is not None for n in ("stiffness", "damping", "backlash"))
+
+    def conservative_drive(self, period: float) -> "Uncertainty":
+        """These ranges with the drive's set where not given, for a robot whose drive was not
+        measured (``period`` [s]: the control period): latency up to half a tick, a current
+        loop up to 0.2 ms (an EPOS2-class amplifier's current loop is faster), a transmission
+        stiffness of 2,000-10,000 N m/rad at the joint (small planetary gearheads:
+        0.6-3 N m/arcmin), damping 0.3-1.5 N m s/rad (damping ratios of about 0.05-0.25 of
+        the rotor-link mode of the five-bar's joints) and a backlash up to 0.2 degrees."""
+        given = {n: getattr(self, n) for n in self._DRIVE if getattr(self, n) is not None}
+        defaults = {"latency": (0.0, 0.5 * period), "current_time_constant": (0.0, 2e-4),
+                    "stiffness": (2000.0, 10000.0), "damping": (0.3, 1.5),
+                    "backlash": (0.0, math.radians(0.2))}
+        return dataclasses.replace(self, **{**defaults, **given})
 
     @staticmethod
     def none() -> "Uncertainty":
@@ -85,8 +137,13 @@ class Uncertainty:
         if unknown:
             raise ValueError(f"uncertainty: unknown key(s) {unknown}")
         d = dict(d)
-        if "payload_mass" in d:
-            d["payload_mass"] = tuple(float(x) for x in d["payload_mass"])
+        for name in ("payload_mass",) + Uncertainty._DRIVE:
+            if d.get(name) is not None:
+                v = d[name]
+                if not (isinstance(v, (list, tuple)) and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                    raise ValueError(f"uncertainty.{name}: expected [low, high], got {v!r}")
+                d[name] = tuple(float(x) for x in v)
         return Uncertainty(**d)
 
     def to_dict(self) -> dict:
@@ -94,8 +151,9 @@ class Uncertainty:
 
 
 def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
-    """The leaves one plant draws: ({link field: value}, {actuator field: value})."""
-    keys = jax.random.split(key, 7)
+    """The leaves one plant draws: ({link field: value}, {actuator field: value},
+    {drive field: value})."""
+    keys = jax.random.split(key, 8)
 
     def scale(k, x, r):
         x = jnp.asarray(x)
@@ -111,22 +169,45 @@ def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
     actuators = {"armature": scale(keys[3], a.armature, unc.armature),
                  "viscous": scale(keys[4], a.viscous, unc.viscous),
                  "coulomb": scale(keys[5], a.coulomb, unc.coulomb)}
-    return links, actuators
+    drive = {}
+    dkeys = jax.random.split(keys[7], len(Uncertainty._DRIVE))
+    for k, name in zip(dkeys, Uncertainty._DRIVE):
+        r = getattr(unc, name)
+        if r is None:
+            continue
+        shape = np.shape(getattr(nominal.drive, name))
+        if name == "stiffness":  # log-uniform: the stiffness range spans a factor of several
+            lo, hi = math.log(r[0]), math.log(r[1])
+            drive[name] = jnp.exp(jax.random.uniform(k, shape, nominal.dtype, lo, hi))
+        else:
+            drive[name] = jax.random.uniform(k, shape, nominal.dtype, r[0], r[1])
+    return links, actuators, drive
+
+
+def drive_structure(nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
+    """``nominal`` with the transmission its samples have: compliant when the uncertainty
+    samples the transmission (a plant batch shares its static structure)."""
+    if unc.samples_transmission and not nominal.drive.compliant:
+        return nominal.replace(drive=nominal.drive.replace(transmission="compliant"))
+    return nominal
 
 
 def _with_leaves(nominal: FiveBarParams, leaves) -> FiveBarParams:
-    links, actuators = leaves
-    return nominal.replace(**links, actuators=nominal.actuators.replace(**actuators))
+    links, actuators, drive = leaves
+    return nominal.replace(**links, actuators=nominal.actuators.replace(**actuators),
+                           drive=nominal.drive.replace(**drive))
 
 
 def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
     """One plant drawn around ``nominal``; pure in ``key`` (vmap over keys for a batch)."""
+    nominal = drive_structure(nominal, unc)
     return _with_leaves(nominal, _sampled_leaves(key, nominal, unc))
 
 
 def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
     """``sample_plant_params`` for each of the keys (B,): the sampled leaves get a leading (B,)
     axis, the others (geometry, gravity, ...) stay shared."""
+    nominal = drive_structure(nominal, unc)
     return _with_leaves(nominal, jax.vmap(lambda k: _sampled_leaves(k, nominal, unc))(keys))
 
 
@@ -139,9 +220,9 @@ def _study_keys(key):
 class UncertainPlant:
     """A plant seen through an imperfect sensor and actuation path.
 
-    noise: (T, 2) [rad] added to the reading at tick k (None: exact reading); the state counts
-    the ticks to index it. extra_delay: bool (traced, so it vmaps): apply each torque one tick
-    late. With noise, ``observe`` returns the noisy angle; the true one is reading - noise[k].
+    noise: (T, 2) [rad] added to the encoder's angle at tick k (None: exact reading); the state
+    counts the ticks to index it. extra_delay: bool (traced, so it vmaps): apply each torque one
+    tick late. ``observe`` gives the true link angle, ``encoder_angle`` the noisy one.
     """
 
     inner: Any
@@ -157,11 +238,14 @@ class UncertainPlant:
         return (s, jnp.zeros((), jnp.int32), jnp.zeros_like(jnp.asarray(theta0)))
 
     def observe(self, state):
+        return self.inner.observe(state[0])
+
+    def encoder_angle(self, state):
         s, k, _ = state
-        theta, omega = self.inner.observe(s)
+        theta = encoder_angle(self.inner, s)
         if self.noise is not None:
             theta = theta + self.noise[jnp.minimum(k, self.noise.shape[0] - 1)]
-        return theta, omega
+        return theta
 
     def step(self, state, tau, dt):
         s, k, tau_prev = state
@@ -182,6 +266,15 @@ class MonteCarloSetup:
     uncertainty: Uncertainty = static_field(Uncertainty())
     integrator: str = static_field("rk4")
     substeps: int = static_field(1)
+    drive_substeps: int = static_field(4)
+    backlash_smoothing: float = static_field(0.0)
+    structure: tuple | None = static_field(None)
+
+    def __post_init__(self):
+        # the plants' structure (static: jit traces the params) from the concrete nominal
+        if self.structure is None:
+            object.__setattr__(self, "structure", plant_structure(self.nominal,
+                                                                  self.uncertainty))
 
 
 def sampled_plant(setup: MonteCarloSetup, key):
@@ -196,8 +289,29 @@ def sampled_plant(setup: MonteCarloSetup, key):
         shape = setup.reference[0].shape
         noise = unc.sensor_noise_counts * q * jax.random.normal(k_noise, shape,
                                                                 setup.nominal.dtype)
-    return UncertainPlant(AnalyticPlant(params, setup.integrator, setup.substeps), delayed,
-                          noise)
+    return UncertainPlant(setup_plant(setup, params), delayed, noise)
+
+
+def plant_structure(nominal: FiveBarParams, unc: Uncertainty) -> tuple:
+    """(compliant, latency, current-loop lag): which drive effects a study's plants have, from
+    the nominal params (concrete) and the uncertainty."""
+    compliant = nominal.drive.compliant or unc.samples_transmission
+    latency = unc.latency is not None or not _concretely_zero(nominal.drive.latency)
+    lag = (unc.current_time_constant is not None
+           or not _concretely_zero(nominal.drive.current_time_constant))
+    return (bool(compliant), bool(latency), bool(lag))
+
+
+def setup_plant(setup: "MonteCarloSetup", params: FiveBarParams):
+    """The plant of one study's params: the structure (rigid or drive plant, latency) the
+    setup fixed, the values from ``params`` (traced)."""
+    compliant, latency, lag = setup.structure
+    if compliant or lag:
+        plant = DrivePlant(params, setup.integrator, setup.drive_substeps,
+                           setup.backlash_smoothing)
+    else:
+        plant = AnalyticPlant(params, setup.integrator, setup.substeps)
+    return LatencyPlant(plant, params.drive.latency) if latency else plant
 
 
 def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
@@ -205,15 +319,18 @@ def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
     (true angle, both joints), peak applied torque [N m], saturation time [s] (the longer of
     the two joints), smallest singularity measure, and the failure flags."""
     plant = sampled_plant(setup, key)
-    noisy = plant.noise is not None
-    trace, s = ro.rollout(plant, setup.model, setup.gains, setup.reference, setup.config,
-                          record=noisy)
-    if noisy:  # the summary saw the noisy reading: take the error of the true angle
-        err = setup.reference[0] - (trace.theta - plant.noise)
-        sse, max_err = jnp.sum(err**2, 0), jnp.max(jnp.abs(err), 0)
-    else:
-        sse, max_err = s.sse, s.max_error
-    return _metrics(setup, s, sse, max_err)
+    _, s = ro.rollout(plant, setup.model, setup.gains, setup.reference, setup.config,
+                      record=False)
+    metrics = _metrics(setup, s, s.sse, s.max_error)
+    if has_drive(setup):  # (the fused path, for the ideal drive, has no encoder side of its own)
+        metrics["rms_error_encoder"] = jnp.sqrt(jnp.sum(s.sse_encoder, -1) / (2.0 * s.ticks))
+        metrics["rms_dtau"] = jnp.sqrt(jnp.sum(s.sum_dtau2, -1) / (2.0 * (s.ticks - 1)))
+    return metrics
+
+
+def has_drive(setup: "MonteCarloSetup") -> bool:
+    """Whether the study's plants have drive effects (sampled, or the nominal's)."""
+    return any(setup.structure)
 
 
 def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
@@ -238,10 +355,10 @@ def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
 
 
 def fused_applies(setup: MonteCarloSetup) -> bool:
-    """Whether ``fused_metrics`` can run the study: no encoder noise and no random delay (the
-    fused kernel models neither)."""
+    """Whether ``fused_metrics`` can run the study: no encoder noise, no random delay and the
+    ideal drive (the fused kernel models none of them)."""
     unc = setup.uncertainty
-    return unc.sensor_noise_counts == 0 and unc.delay_probability == 0
+    return unc.sensor_noise_counts == 0 and unc.delay_probability == 0 and not has_drive(setup)
 
 
 def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
@@ -334,8 +451,7 @@ def error_traces(setup: MonteCarloSetup, key):
     """The true joint error (T, 2) [rad] of one sampled rollout (for envelopes)."""
     plant = sampled_plant(setup, key)
     trace, _ = ro.rollout(plant, setup.model, setup.gains, setup.reference, setup.config)
-    theta = trace.theta if plant.noise is None else trace.theta - plant.noise
-    return {"error": setup.reference[0] - theta}
+    return {"error": setup.reference[0] - trace.theta}
 
 
 def statistics(samples: dict) -> dict:
@@ -346,7 +462,10 @@ def statistics(samples: dict) -> dict:
     for reason in ("diverged", "left_workspace", "near_singularity"):
         out[f"{reason}_rate"] = float(np.mean(samples[reason]))
     for name, unit in (("rms_error", "rad"), ("max_error", "rad"), ("peak_torque", "N m"),
-                       ("saturation_time", "s")):
+                       ("saturation_time", "s"), ("rms_error_encoder", "rad"),
+                       ("rms_dtau", "N m")):
+        if name not in samples:
+            continue
         vals = samples[name][ok]
         out[name] = {"unit": unit, "mean": float(np.mean(vals)) if vals.size else None,
                      **{f"p{q}": (float(np.percentile(vals, q)) if vals.size else None)

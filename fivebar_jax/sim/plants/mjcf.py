@@ -22,6 +22,14 @@ The actuated joints carry the params' armature, viscous damping and Coulomb fric
 the torque limit) drive joint 2 then joint 5, so ``ctrl = (tau2, tau5)``. Contacts are off.
 A keyframe "home" holds the loop assembled at the paper's circle centre (for the viewer).
 
+With a compliant transmission (``params.drive``) each motor drives a rotor body of its own
+(a hinge at the motor's pivot, after the two chains: qpos[4:6] = (rotor2, rotor5), with the
+armature, damping and frictionloss), coupled to its link by a fixed tendon rotor - link of the
+drive's stiffness, damping and springlength dead band [-backlash/2, backlash/2]; the link joints
+then carry none. A current loop (``drive.current_time_constant`` > 0) is a ``filterexact``
+actuator: MuJoCo's own first-order filter on the torque command. MuJoCo has no latency: the
+rollout's ``LatencyPlant`` splits the tick around any plant, this one included.
+
 MuJoCo measures a child's hinge angle relative to its parent, so with qpos ordered as
 ``TREE_JOINTS`` = (joint2, joint3, joint5, joint4):
 
@@ -42,6 +50,8 @@ from fivebar_jax.model.params import FiveBarParams, validate_params
 
 # qpos / qvel order of the generated model (depth-first body order of the two chains)
 TREE_JOINTS = ("joint2", "joint3", "joint5", "joint4")
+ROTOR_JOINTS = ("rotor2", "rotor5")  # only with a compliant transmission, after TREE_JOINTS
+ROTOR_DOFS = (4, 5)
 ACTUATED_DOFS = (0, 2)  # joint2, joint5 in qpos/qvel
 PASSIVE_DOFS = (1, 3)  # joint3, joint4
 MOTORS = ("motor2", "motor5")
@@ -66,6 +76,8 @@ class SimSettings:
         constraint's regularisation is (1 - d) / d = 1e-4 of the constraint-space inertia.
     solref_friction / solimp_friction: the same for the frictionloss rows (None: as above).
     solver, iterations, ls_iterations, tolerance: MuJoCo's constraint solver options.
+    euler_damping: MuJoCo's Euler integrates joint damping implicitly (its eulerdamp flag);
+        False makes it the semi-implicit Euler of the analytic and drive plants.
     """
 
     timestep: float = 1e-4
@@ -78,6 +90,7 @@ class SimSettings:
     iterations: int = 20
     ls_iterations: int = 20
     tolerance: float = 1e-10
+    euler_damping: bool = True
 
     def __post_init__(self):
         for name in ("solref", "solimp", "solref_friction", "solimp_friction"):
@@ -169,10 +182,42 @@ def mjcf_xml(params: FiveBarParams, settings: SimSettings | None = None, **overr
         return (f'<inertial pos="{_vec(*c)}" mass="{_f(mass[k])}" '
                 f'diaginertia="{_vec(izz[k], izz[k], izz[k])}"/>')
 
-    def motor_joint(name, j):
+    drive = params.drive
+    compliant = drive.compliant
+
+    def driven_joint(name, j):  # the joint the motor turns: the link's, or the rotor's
         return (f'<joint name="{name}" type="hinge" axis="0 0 1" armature="{_f(arm[j])}" '
                 f'damping="{_f(visc[j])}" frictionloss="{_f(coul[j])}" '
                 f'solreffriction="{_vec(*fsr)}" solimpfriction="{_vec(*fsi)}"/>')
+
+    def motor_joint(name, j):
+        if compliant:
+            return f'<joint name="{name}" type="hinge" axis="0 0 1"/>'
+        return driven_joint(name, j)
+
+    rotors, tendons = "", ""
+    if compliant:
+        k, c, b = (np.asarray(x) for x in (drive.stiffness, drive.damping, drive.backlash))
+        # a rotor body: the joint's armature is its inertia (the body's own is negligible)
+        rotors = "\n".join(
+            f'    <body name="{ROTOR_JOINTS[j]}" pos="{_vec(*pivot)}">\n'
+            f'      {driven_joint(ROTOR_JOINTS[j], j)}\n'
+            f'      <inertial pos="0 0 0" mass="1e-9" diaginertia="1e-12 1e-12 1e-12"/>\n'
+            f'    </body>' for j, pivot in ((0, (l1, 0.0, 0.0)), (1, (0.0, 0.0, 0.0))))
+        tendons = "<tendon>\n" + "\n".join(
+            f'    <fixed name="transmission{n}" stiffness="{_f(k[j])}" damping="{_f(c[j])}" '
+            f'springlength="{_vec(-0.5 * b[j], 0.5 * b[j])}">'
+            f'<joint joint="{ROTOR_JOINTS[j]}" coef="1"/><joint joint="joint{n}" coef="-1"/>'
+            f'</fixed>' for j, n in ((0, "2"), (1, "5"))) + "\n  </tendon>"
+    tc = np.asarray(drive.current_time_constant)
+
+    def motor(j):
+        joint = ROTOR_JOINTS[j] if compliant else ("joint2", "joint5")[j]
+        rng = _vec(-lim[j], lim[j])
+        if tc[j] > 0:
+            return (f'<general name="{MOTORS[j]}" joint="{joint}" dyntype="filterexact" '
+                    f'dynprm="{_f(tc[j])}" gainprm="1" biastype="none" ctrlrange="{rng}"/>')
+        return f'<motor name="{MOTORS[j]}" joint="{joint}" gear="1" ctrlrange="{rng}"/>'
 
     def link_geom(length, rgba):
         return (f'<geom type="capsule" fromto="0 0 0 {_f(length)} 0 0" size="0.006" '
@@ -188,7 +233,7 @@ def mjcf_xml(params: FiveBarParams, settings: SimSettings | None = None, **overr
           integrator="{settings.integrator}" solver="{settings.solver}"
           iterations="{settings.iterations}" ls_iterations="{settings.ls_iterations}"
           tolerance="{_f(settings.tolerance)}">
-    <flag contact="disable"/>
+    <flag contact="disable"{'' if settings.euler_damping else ' eulerdamp="disable"'}/>
   </option>
   <default>
     <geom contype="0" conaffinity="0" group="1"/>
@@ -222,15 +267,17 @@ def mjcf_xml(params: FiveBarParams, settings: SimSettings | None = None, **overr
         <site name="tip4" pos="{_vec(l4, 0.0, 0.0)}" size="0.008"/>
       </body>
     </body>
+{rotors}
   </worldbody>
+  {tendons}
   <equality>
     <connect name="loop" site1="{TIP_SITES[0]}" site2="{TIP_SITES[1]}"
              solref="{_vec(*sr)}" solimp="{_vec(*si)}"/>
   </equality>
   {home}
   <actuator>
-    <motor name="{MOTORS[0]}" joint="joint2" gear="1" ctrlrange="{_vec(-lim[0], lim[0])}"/>
-    <motor name="{MOTORS[1]}" joint="joint5" gear="1" ctrlrange="{_vec(-lim[1], lim[1])}"/>
+    {motor(0)}
+    {motor(1)}
   </actuator>
 </mujoco>
 """
@@ -244,6 +291,8 @@ def _home_keyframe(params: FiveBarParams) -> str:
     th = kin.inverse_kinematics(params, jnp.asarray(PAPER_CIRCLE_CENTER, params.dtype))
     qpos, _ = assembled_qpos_qvel(params, th, jnp.zeros_like(th))
     qpos = np.asarray(qpos)
+    if params.drive.compliant:
+        qpos = np.concatenate([qpos, np.asarray(th)])
     if not np.all(np.isfinite(qpos)):
         return ""
     return f'<keyframe><key name="home" qpos="{_vec(*qpos)}"/></keyframe>'
@@ -255,7 +304,8 @@ def mj_model(params: FiveBarParams, settings: SimSettings | None = None, **overr
 
     model = mujoco.MjModel.from_xml_string(mjcf_xml(params, settings, **overrides))
     names = tuple(model.joint(i).name for i in range(model.njnt))
-    if names != TREE_JOINTS or tuple(model.jnt_qposadr) != (0, 1, 2, 3):
+    expected = TREE_JOINTS + (ROTOR_JOINTS if params.drive.compliant else ())
+    if names != expected or tuple(model.jnt_qposadr) != tuple(range(len(expected))):
         raise AssertionError(f"unexpected joint layout {names}")  # a bug in mjcf_xml
     return model
 
@@ -299,3 +349,17 @@ def assembled_qpos_qvel(params: FiveBarParams, theta, omega):
     angles = jnp.stack([theta[..., 0], th34[..., 0], th34[..., 1], theta[..., 1]], axis=-1)
     rates = jnp.stack([omega[..., 0], w34[..., 0], w34[..., 1], omega[..., 1]], axis=-1)
     return link_angles_to_qpos(angles), link_angles_to_qpos(rates)
+
+
+def drive_qpos_qvel(params: FiveBarParams, theta, omega, rotor=None, rotor_rate=None):
+    """``assembled_qpos_qvel`` with, for a compliant transmission, the rotors' angles and rates
+    (..., 2) appended (default: on their links)."""
+    qpos, qvel = assembled_qpos_qvel(params, theta, omega)
+    if not params.drive.compliant:
+        return qpos, qvel
+    theta = jnp.asarray(theta)
+    omega = jnp.asarray(omega) + jnp.zeros_like(theta)
+    rotor = theta if rotor is None else jnp.asarray(rotor)
+    rotor_rate = omega if rotor_rate is None else jnp.asarray(rotor_rate) + jnp.zeros_like(theta)
+    return (jnp.concatenate([qpos, rotor], axis=-1),
+            jnp.concatenate([qvel, rotor_rate], axis=-1))

@@ -107,7 +107,7 @@ class MuJoCoCPlant:
 
     def init(self, theta0, omega0):
         """FULLPHYSICS state (nstate,) of the assembled loop at actuated angles/rates (2,)."""
-        qpos, qvel = mjcf.assembled_qpos_qvel(self.params, theta0, omega0)
+        qpos, qvel = mjcf.drive_qpos_qvel(self.params, theta0, omega0)
         template = jnp.asarray(self.engine.template)
         return (template.at[self.engine.qpos_slice].set(qpos)
                 .at[self.engine.qvel_slice].set(qvel))
@@ -116,6 +116,13 @@ class MuJoCoCPlant:
         qpos = state[..., self.engine.qpos_slice]
         qvel = state[..., self.engine.qvel_slice]
         return mjcf.actuated_from_qpos(qpos), mjcf.actuated_from_qpos(qvel)
+
+    def encoder_angle(self, state):
+        """The rotors' angles (compliant transmission, encoder on the motor), else the links'."""
+        qpos = state[..., self.engine.qpos_slice]
+        if self.params.drive.encoder_on_motor:
+            return qpos[..., jnp.asarray(mjcf.ROTOR_DOFS)]
+        return mjcf.actuated_from_qpos(qpos)
 
     def step(self, state, tau, dt):
         """One control tick of dt seconds under the motor torques tau (2,) [N m]."""
