@@ -8,6 +8,7 @@ loop), built and driven from Python by ``runtime``.
 from fivebar_jax.export.gainfile import (  # noqa: F401
     ERROR_CODES,
     PLANT_SCHEMA,
+    ROBOT_SCHEMA,
     RATED_TORQUE_NM,
     RATED_VELOCITY_RAD_S,
     SCHEMA,
@@ -15,16 +16,19 @@ from fivebar_jax.export.gainfile import (  # noqa: F401
     GainFileError,
     Limits,
     make_gain_file,
+    check_robot,
     make_provenance,
     parse_gain_file,
     read_gain_file,
     read_plant_file,
+    read_robot_file,
     render_c_header,
     render_gain_file,
     render_ros2_yaml,
     write_c_header,
     write_gain_file,
     write_plant_file,
+    write_robot_file,
     write_ros2_yaml,
 )
 from fivebar_jax.export.runner import (  # noqa: F401,E402

@@ -1,29 +1,18 @@
-"""The gain file: what the robot loads (schema ``fivebar-gains/1``), and the plant file.
+"""The gain file: what the robot loads (schema ``fivebar-gains/2``), the plant file and the
+robot configuration. Their layout, codes, ranges and rules are the tables of
+``fivebar_jax.spec``; this module writes the files and holds them to those rules, as the C
+loader (export/runtime/src/gainfile.c, driven by the tables generated from the same spec) does.
 
-A human-readable TOML file, SI units, one file with the gains, the controller settings, the
-limits, the model parameters the computed-torque law needs, provenance and a checksum::
+A human-readable TOML file, SI units: provenance, the robot's identity (name + SHA-256 of the
+model values), the controller settings (with the rate the gains were tuned for), the gains,
+the runtime monitors' limits, the model the computed-torque law inverts, and a checksum
+(SHA-256 of every byte before the ``[checksum]`` line). ``fivebar_jax.spec.layout`` documents
+every key. A file this module writes is one ``fivebar-rt check`` accepts, and the reverse:
+``validate_sections`` runs ``GAIN_RULES`` in their order with their codes.
 
-    schema = "fivebar-gains/1"
-    [provenance]   source_params_sha256, source_gains_sha256, created, package_version, generator
-    [controller]   rate_hz, quantize, velocity_cutoff_hz (0: no filter), delay_ticks,
-                   integral_limit            (fivebar_jax.control.ControllerConfig)
-                   saturate
-    [gains]        kp, kv, ki                (per joint: joint 2, joint 5)
-    [limits]       max_velocity [rad/s], singularity_margin  (the runtime's safety monitors)
-    [model]        lengths, mass, inertia, com_distance, com_angle, payload_mass, gravity,
-                   working_mode, assembly_mode           (fivebar_jax.params.FiveBarParams)
-    [actuators]    the ActuatorParams fields; torque_limit is where the controller saturates
-    [checksum]     sha256 = SHA-256 of every byte before the "[checksum]" line
-
-The C loader (export/runtime/src/gainfile.c) and ``read_gain_file`` here refuse the same
-files with the same codes (``ERROR_CODES``, mirrored from fivebar/fivebar.h): unknown or
-missing keys, a wrong schema, a bad checksum, NaN/inf, non-positive gains, gains outside the
-stability region (Routh-Hurwitz of s^3 + kv s^2 + kp s + ki: kp, kv > 0, ki >= 0,
-kv kp > ki), limits beyond the actuator's rating (``RATED_TORQUE_NM``,
-``RATED_VELOCITY_RAD_S``), and any other value out of range.
-
-The plant file (schema ``fivebar-plant/1``: provenance, model, actuators, checksum) gives
-``fivebar-rt run --plant`` a simulated robot that differs from the controller's model.
+The plant file (schema ``fivebar-plant/1``) gives ``fivebar-rt run --plant`` a simulated robot
+that differs from the controller's model; the robot file (``fivebar-robot/1``) is what
+``fivebar-rt run/check --robot`` holds a gain file's identity to.
 """
 
 from __future__ import annotations
@@ -32,6 +21,9 @@ import dataclasses
 import datetime
 import hashlib
 import math
+import os
+import re
+import stat
 import tomllib
 
 import numpy as np
@@ -39,49 +31,31 @@ import numpy as np
 from fivebar_jax.atomic import write_text_atomic
 from fivebar_jax.control import ControllerConfig, Gains
 from fivebar_jax.params import (
-    ActuatorParams,
     FiveBarParams,
     ParamsError,
     params_from_dict,
     params_to_dict,
 )
+from fivebar_jax.spec import errors as spec_errors
+from fivebar_jax.spec import layout as spec_layout
+from fivebar_jax.spec import limits as spec_limits
+from fivebar_jax.spec.ranges import RATING
 
-SCHEMA = "fivebar-gains/1"
-PLANT_SCHEMA = "fivebar-plant/1"
+SCHEMA = spec_layout.GAIN_FILE.schema
+PLANT_SCHEMA = spec_layout.PLANT_FILE.schema
+ROBOT_SCHEMA = spec_layout.ROBOT_FILE.schema
+RATED_TORQUE_NM = RATING["torque_nm"]
+RATED_VELOCITY_RAD_S = RATING["velocity_rad_s"]
+RATING_TOLERANCE = RATING["tolerance"]
+DEFAULT_ROBOT_NAME = "fivebar"
 
-# The hardware's rating (FB_RATED_* in export/runtime/include/fivebar/fivebar.h; a test holds
-# the two equal): 1.7 N m continuous joint torque; the GP32's 6000 rpm input speed over 66:1.
-RATED_TORQUE_NM = 1.7
-RATED_VELOCITY_RAD_S = 6000.0 * 2.0 * math.pi / 60.0 / 66.0
-RATING_TOLERANCE = 1e-6  # FB_RATING_TOLERANCE: a float32 round trip of 1.7 is not beyond 1.7
-DEFAULT_SINGULARITY_MARGIN = 0.05  # kinematics.DEFAULT_SINGULARITY_MARGIN
-
-# fb_status of fivebar.h: one code per refusal.
-ERROR_CODES = {
-    "FB_OK": 0,
-    "FB_ERR_IO": 1,
-    "FB_ERR_TOO_LARGE": 2,
-    "FB_ERR_ENCODING": 3,
-    "FB_ERR_SYNTAX": 4,
-    "FB_ERR_SCHEMA": 5,
-    "FB_ERR_UNKNOWN_SECTION": 6,
-    "FB_ERR_UNKNOWN_KEY": 7,
-    "FB_ERR_DUPLICATE_KEY": 8,
-    "FB_ERR_MISSING_KEY": 9,
-    "FB_ERR_TYPE": 10,
-    "FB_ERR_CHECKSUM": 11,
-    "FB_ERR_NONFINITE": 12,
-    "FB_ERR_NONPOSITIVE_GAIN": 13,
-    "FB_ERR_UNSTABLE_GAINS": 14,
-    "FB_ERR_LIMIT_EXCEEDS_ACTUATOR": 15,
-    "FB_ERR_INVALID_VALUE": 16,
-}
-MAX_BYTES = 65536
-STR_MAX = 79
+ERROR_CODES = {s.name: s.number for s in spec_errors.STATUS}
+MAX_BYTES = spec_layout.MAX_BYTES
+STR_MAX = spec_layout.STR_MAX
 
 
 class GainFileError(ValueError):
-    """A gain or plant file refused; ``code`` is the loader's FB_ERR_* name."""
+    """A gain, plant or robot file refused; ``code`` is the loader's FB_ERR_* name."""
 
     def __init__(self, code: str, message: str):
         super().__init__(f"{message} [{code}]")
@@ -89,42 +63,46 @@ class GainFileError(ValueError):
         self.detail = message
 
 
-@dataclasses.dataclass(frozen=True)
-class Limits:
-    """The runtime's safety monitors: raw encoder velocity above ``max_velocity`` (2,) [rad/s]
-    or a singularity measure below ``singularity_margin`` puts it in its safe state."""
+def _limit_field(lim):
+    default = spec_limits.default_limits()[lim.name]
+    default = tuple(default) if lim.count else default
+    return (lim.name, tuple if lim.count else type(default), dataclasses.field(default=default))
 
-    max_velocity: tuple = (RATED_VELOCITY_RAD_S, RATED_VELOCITY_RAD_S)
-    singularity_margin: float = DEFAULT_SINGULARITY_MARGIN
+
+# The runtime monitors' settings: one field per fivebar_jax.spec.limits.RUNTIME_LIMITS entry,
+# per-joint ones as tuples of 2, defaults the table's safe defaults.
+Limits = dataclasses.make_dataclass(
+    "Limits", [_limit_field(lim) for lim in spec_limits.RUNTIME_LIMITS], frozen=True,
+    namespace={"__doc__": "The runtime's monitors ([limits] of the gain file; "
+                          "fivebar_jax.spec.limits documents each field, its unit and range)."})
+Limits.__module__ = __name__
 
 
 @dataclasses.dataclass(frozen=True)
 class GainFile:
-    """The contents of a gain file; ``sha256`` is its checksum."""
+    """The contents of a gain file; ``tuned_rate_hz`` None: the config's rate; ``sha256`` is
+    the file's checksum."""
 
     params: FiveBarParams
     gains: Gains
     config: ControllerConfig
     limits: Limits
     provenance: dict
+    robot_name: str = DEFAULT_ROBOT_NAME
+    tuned_rate_hz: float | None = None
     sha256: str = ""
 
 
-# ---- the key layout (the C loader's GAIN_KEYS / PLANT_KEYS) ----------------------------------
-# kind: "f" float, "i" integer, "b" bool, "s" string; n: array length (0: scalar)
-_PROVENANCE = {"source_params_sha256": ("s", 0), "source_gains_sha256": ("s", 0),
-               "created": ("s", 0), "package_version": ("s", 0), "generator": ("s", 0)}
-_CONTROLLER = {"rate_hz": ("f", 0), "quantize": ("b", 0), "velocity_cutoff_hz": ("f", 0),
-               "delay_ticks": ("i", 0), "integral_limit": ("f", 0), "saturate": ("b", 0)}
-_GAINS = {"kp": ("f", 2), "kv": ("f", 2), "ki": ("f", 2)}
-_LIMITS = {"max_velocity": ("f", 2), "singularity_margin": ("f", 0)}
-_MODEL = {"lengths": ("f", 5), "mass": ("f", 4), "inertia": ("f", 4), "com_distance": ("f", 4),
-          "com_angle": ("f", 4), "payload_mass": ("f", 0), "gravity": ("f", 2),
-          "working_mode": ("i", 2), "assembly_mode": ("i", 0)}
-_ACTUATORS = {f.name: ("f", 2) for f in dataclasses.fields(ActuatorParams)}
-GAIN_LAYOUT = {"provenance": _PROVENANCE, "controller": _CONTROLLER, "gains": _GAINS,
-               "limits": _LIMITS, "model": _MODEL, "actuators": _ACTUATORS}
-PLANT_LAYOUT = {"provenance": _PROVENANCE, "model": _MODEL, "actuators": _ACTUATORS}
+# {section: {key: (kind, count)}} of each file, from the spec's layout
+def _kinds(file_layout) -> dict:
+    return {s.name: {k.name: (k.kind, k.count) for k in s.keys} for s in file_layout.sections}
+
+
+GAIN_LAYOUT = _kinds(spec_layout.GAIN_FILE)
+PLANT_LAYOUT = _kinds(spec_layout.PLANT_FILE)
+ROBOT_LAYOUT = _kinds(spec_layout.ROBOT_FILE)
+_FILES = {SCHEMA: spec_layout.GAIN_FILE, PLANT_SCHEMA: spec_layout.PLANT_FILE,
+          ROBOT_SCHEMA: spec_layout.ROBOT_FILE}
 
 
 # ---- writing ---------------------------------------------------------------------------------
@@ -141,16 +119,18 @@ def _toml_value(v) -> str:
     return repr(float(v))  # shortest repr that round-trips: exact through strtod
 
 
-def render_sections(schema: str, sections: dict, comments: dict | None = None) -> str:
+def render_sections(schema: str, sections: dict, comments: bool = True) -> str:
     """TOML text of {section: {key: value}} with a fresh checksum (no validation: the corpus
-    generator writes malformed files through this)."""
-    comments = comments or {}
+    generator writes malformed files through this); comments: each section's doc."""
+    docs = {s.name: s.doc for s in _FILES[schema].sections} if comments and schema in _FILES \
+        else {}
     out = [f'schema = "{schema}"', "# SI units; per-joint arrays are (joint 2, joint 5), "
-           "per-link arrays (link 2, link 3, link 4, link 5)."]
+           "per-link arrays (link 2, link 3, link 4, link 5); fivebar_jax/spec/layout.py "
+           "documents every key."]
     for name, keys in sections.items():
         out.append("")
-        if name in comments:
-            out.extend(f"# {line}" for line in comments[name].splitlines())
+        if name in docs:
+            out.append(f"# {docs[name]}")
         out.append(f"[{name}]")
         out.extend(f"{k} = {_toml_value(v)}" for k, v in keys.items())
     return stamp_checksum("\n".join(out) + "\n\n")
@@ -162,54 +142,60 @@ def stamp_checksum(body: str) -> str:
     return f'{body}[checksum]\nsha256 = "{digest}"\n'
 
 
-_COMMENTS = {
-    "provenance": "Where this file came from.",
-    "controller": "The discrete controller (fivebar_jax.control.ControllerConfig); "
-                  "velocity_cutoff_hz = 0: raw encoder differences.",
-    "gains": "CTC gains: kp [1/s^2], kv [1/s], ki [1/s^3]. Stable iff kp, kv > 0, ki >= 0, "
-             "kv kp > ki.",
-    "limits": f"Safety monitors of the runtime: max_velocity [rad/s] (rating "
-              f"{RATED_VELOCITY_RAD_S:.4g}),\nsingularity_margin [|sin| measure].",
-    "model": "The model the CTC law inverts (fivebar_jax.params.FiveBarParams).",
-    "actuators": f"Drive train; torque_limit [N m] is where the controller saturates "
-                 f"(rating {RATED_TORQUE_NM} N m).",
-}
-
-
 def _floats(x) -> list:
     return [float(v) for v in np.broadcast_to(np.asarray(x, dtype=float), (2,))]
 
 
-def _model_sections(params: FiveBarParams) -> dict:
+def model_sections(params: FiveBarParams) -> dict:
+    """{"model": ..., "actuators": ...} of a FiveBarParams, as the files hold them."""
     d = params_to_dict(params)
-    model = {k: d[k] for k in ("lengths", "mass", "inertia", "com_distance", "com_angle",
-                               "payload_mass", "gravity")}
+    model = {k.name: d[k.name] for k in spec_layout.MODEL.keys}
     model["working_mode"] = [int(s) for s in d["working_mode"]]
     model["assembly_mode"] = int(d["assembly_mode"])
     return {"model": model, "actuators": dict(d["actuators"])}
 
 
+def robot_section(name: str, sections: dict) -> dict:
+    """[robot] of a file whose model and actuators are ``sections``'."""
+    return {"name": name, "model_sha256": spec_layout.model_sha256(sections)}
+
+
+def _limits_section(limits) -> dict:
+    out = {}
+    for lim in spec_limits.RUNTIME_LIMITS:
+        v = getattr(limits, lim.name)
+        cast = float if lim.kind == "f" else int
+        out[lim.name] = [cast(x) for x in np.broadcast_to(v, (2,))] if lim.count else cast(v)
+    return out
+
+
 def gain_file_sections(gf: GainFile) -> dict:
+    """{section: {key: value}} of a GainFile, in the layout's order."""
     c = gf.config
-    prov = {k: str(gf.provenance.get(k, "")) for k in _PROVENANCE}
-    return {
-        "provenance": prov,
-        "controller": {"rate_hz": float(c.rate_hz), "quantize": bool(c.quantize),
+    models = model_sections(gf.params)
+    tuned = c.rate_hz if gf.tuned_rate_hz is None else gf.tuned_rate_hz
+    sections = {
+        "provenance": {k.name: str(gf.provenance.get(k.name, ""))
+                       for k in spec_layout.PROVENANCE.keys},
+        "robot": robot_section(gf.robot_name, models),
+        "controller": {"rate_hz": float(c.rate_hz), "tuned_rate_hz": float(tuned),
+                       "quantize": bool(c.quantize),
                        "velocity_cutoff_hz": float(c.velocity_cutoff_hz or 0.0),
                        "delay_ticks": int(c.delay_ticks),
                        "integral_limit": float(c.integral_limit), "saturate": bool(c.saturate)},
         "gains": {k: _floats(getattr(gf.gains, k)) for k in ("kp", "kv", "ki")},
-        "limits": {"max_velocity": _floats(gf.limits.max_velocity),
-                   "singularity_margin": float(gf.limits.singularity_margin)},
-        **_model_sections(gf.params),
+        "limits": _limits_section(gf.limits),
+        **models,
     }
+    assert list(sections) == list(GAIN_LAYOUT), "gain_file_sections: the layout changed"
+    return sections
 
 
 def render_gain_file(gf: GainFile) -> str:
     """The gain file's text; GainFileError if the runtime would refuse it."""
     sections = gain_file_sections(gf)
-    _validate_gain_sections(sections)
-    return render_sections(SCHEMA, sections, _COMMENTS)
+    validate_sections(sections, spec_layout.GAIN_FILE)
+    return render_sections(SCHEMA, sections)
 
 
 def make_provenance(params_source: bytes | str | None = None,
@@ -231,9 +217,14 @@ def make_provenance(params_source: bytes | str | None = None,
 
 
 def make_gain_file(params: FiveBarParams, gains: Gains, config: ControllerConfig | None = None,
-                   limits: Limits | None = None, provenance: dict | None = None) -> GainFile:
-    """Assemble (and validate) a GainFile; provenance defaults to hashes of the params and gains
-    as JSON."""
+                   limits=None, provenance: dict | None = None, *,
+                   tuned_rate_hz: float | None = None,
+                   robot_name: str = DEFAULT_ROBOT_NAME) -> GainFile:
+    """Assemble and validate a GainFile (GainFileError with the runtime's code on refusal).
+
+    tuned_rate_hz: the rate the gains were tuned for (None: the config's rate); limits None:
+    the safe defaults of fivebar_jax.spec.limits; provenance None: hashes of the params and
+    gains as JSON."""
     import json
 
     config = ControllerConfig() if config is None else config
@@ -242,7 +233,7 @@ def make_gain_file(params: FiveBarParams, gains: Gains, config: ControllerConfig
         provenance = make_provenance(json.dumps(params_to_dict(params), sort_keys=True),
                                      json.dumps(gains.to_dict(), sort_keys=True))
     gf = GainFile(params=params, gains=gains, config=config, limits=limits,
-                  provenance=provenance)
+                  provenance=provenance, robot_name=robot_name, tuned_rate_hz=tuned_rate_hz)
     text = render_gain_file(gf)
     return dataclasses.replace(gf, sha256=_checksum_of(text))
 
@@ -261,10 +252,25 @@ def write_plant_file(path, params: FiveBarParams, provenance: dict | None = None
     if provenance is None:
         provenance = make_provenance(json.dumps(params_to_dict(params), sort_keys=True),
                                      generator="fivebar_jax.export.write_plant_file")
-    sections = {"provenance": {k: str(provenance.get(k, "")) for k in _PROVENANCE},
-                **_model_sections(params)}
-    _check_model(sections["model"], sections["actuators"])
-    text = render_sections(PLANT_SCHEMA, sections, _COMMENTS)
+    sections = {"provenance": {k.name: str(provenance.get(k.name, ""))
+                               for k in spec_layout.PROVENANCE.keys},
+                **model_sections(params)}
+    validate_sections(sections, spec_layout.PLANT_FILE)
+    text = render_sections(PLANT_SCHEMA, sections)
+    write_text_atomic(path, text)
+    return _checksum_of(text)
+
+
+def render_robot_file(params: FiveBarParams, name: str = DEFAULT_ROBOT_NAME) -> str:
+    sections = {"robot": robot_section(name, model_sections(params))}
+    validate_sections(sections, spec_layout.ROBOT_FILE)
+    return render_sections(ROBOT_SCHEMA, sections)
+
+
+def write_robot_file(path, params: FiveBarParams, name: str = DEFAULT_ROBOT_NAME) -> str:
+    """Write the robot configuration (schema fivebar-robot/1) of the robot ``params`` model:
+    what ``fivebar-rt run/check --robot`` holds gain files to."""
+    text = render_robot_file(params, name)
     write_text_atomic(path, text)
     return _checksum_of(text)
 
@@ -277,8 +283,8 @@ def _checksum_of(text: str) -> str:
 
 def parse_gain_file(text: str | bytes) -> GainFile:
     """Parse and validate a gain file's text: the C loader's refusals, with its codes."""
-    text, body, digest, doc = _parse_common(text, SCHEMA, GAIN_LAYOUT)
-    _validate_gain_sections(doc)
+    _, _, digest, doc = _parse_common(text, SCHEMA, GAIN_LAYOUT)
+    validate_sections(doc, spec_layout.GAIN_FILE)
     return _gain_file_from_sections(doc, digest)
 
 
@@ -290,17 +296,55 @@ def read_gain_file(path) -> GainFile:
 def read_plant_file(path) -> FiveBarParams:
     """Read and validate a plant file; returns its FiveBarParams."""
     _, _, _, doc = _parse_common(_read_bytes(path), PLANT_SCHEMA, PLANT_LAYOUT)
-    _check_finite(doc, PLANT_LAYOUT)
-    _check_model(doc["model"], doc["actuators"])
+    validate_sections(doc, spec_layout.PLANT_FILE)
     return _params_from_sections(doc)
 
 
+def read_robot_file(path) -> dict:
+    """Read and validate a robot configuration; returns its [robot] section."""
+    _, _, _, doc = _parse_common(_read_bytes(path), ROBOT_SCHEMA, ROBOT_LAYOUT)
+    validate_sections(doc, spec_layout.ROBOT_FILE)
+    return dict(doc["robot"])
+
+
+def check_robot(gf: GainFile, robot: dict) -> None:
+    """fb_check_robot: FB_ERR_WRONG_ROBOT unless the gain file is for ``robot``
+    (read_robot_file's dict)."""
+    mine = robot_section(gf.robot_name, model_sections(gf.params))
+    if mine["name"] != robot["name"]:
+        raise GainFileError("FB_ERR_WRONG_ROBOT", f"the gain file is for robot "
+                            f"'{mine['name']}', this is '{robot['name']}'")
+    if mine["model_sha256"] != robot["model_sha256"]:
+        raise GainFileError("FB_ERR_WRONG_ROBOT", f"the gain file's model "
+                            f"{mine['model_sha256'][:12]}... is not robot '{robot['name']}''s "
+                            f"model {robot['model_sha256'][:12]}...")
+
+
 def _read_bytes(path) -> bytes:
+    """At most MAX_BYTES + 1 bytes of a regular file; opened without blocking (a FIFO would
+    block forever) and refused unless regular."""
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_BYTES + 1)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as exc:
         raise GainFileError("FB_ERR_IO", f"{path}: {exc.strerror}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            what = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
+                    else "not a regular file")
+            raise GainFileError("FB_ERR_NOT_REGULAR_FILE", f"{path}: {what}")
+        chunks, n = [], 0
+        while n <= MAX_BYTES:
+            chunk = os.read(fd, MAX_BYTES + 1 - n)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            n += len(chunk)
+    except OSError as exc:
+        raise GainFileError("FB_ERR_IO", f"{path}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
     if len(data) > MAX_BYTES:
         raise GainFileError("FB_ERR_TOO_LARGE", f"{path}: larger than {MAX_BYTES} bytes")
     return data
@@ -316,6 +360,7 @@ def _parse_common(data, schema, layout):
     if bad:
         raise GainFileError("FB_ERR_ENCODING", f"byte 0x{data[bad[0]]:02x} at offset {bad[0]}")
     text = data.decode("ascii")
+    _check_subset(text)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -348,8 +393,7 @@ def _parse_common(data, schema, layout):
     given = checksum.get("sha256")
     if given is None:
         raise GainFileError("FB_ERR_CHECKSUM", "no [checksum] sha256 at the end of the file")
-    if not (isinstance(given, str) and len(given) == 64
-            and all(c in "0123456789abcdef" for c in given)):
+    if not (isinstance(given, str) and _is_hex64(given)):
         raise GainFileError("FB_ERR_CHECKSUM", "checksum.sha256 must be 64 lowercase hex digits")
     at = text.find("\n[checksum]")
     body = text[:at + 1] if at >= 0 else text
@@ -358,6 +402,51 @@ def _parse_common(data, schema, layout):
         raise GainFileError("FB_ERR_CHECKSUM", f"sha256 of the file is {actual[:12]}..., the "
                             f"file says {given[:12]}... (edited?)")
     return text, body, given, doc
+
+
+_DECIMAL = re.compile(r"[+-]?(inf|nan|(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?)$")
+
+
+def _check_subset(text: str) -> None:
+    """Where TOML allows more than the runtime's subset (gainfile.c): a key or section given
+    twice (FB_ERR_DUPLICATE_KEY, tomllib calls it a syntax error), escapes in strings and
+    numbers other than decimal (hex, octal, binary, underscores: FB_ERR_SYNTAX)."""
+    section, seen = None, set()
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            name = line.split("]", 1)[0] + "]"
+            if name in seen:
+                raise GainFileError("FB_ERR_DUPLICATE_KEY", f"line {n}: section {name} given "
+                                    "twice")
+            seen.add(name)
+            section = name
+            continue
+        key, eq, value = line.partition("=")
+        if not eq:
+            continue  # tomllib reports it
+        where = (section, key.strip())
+        if where in seen:
+            raise GainFileError("FB_ERR_DUPLICATE_KEY", f"line {n}: {key.strip()} given twice")
+        seen.add(where)
+        value = value.strip()
+        if value.startswith('"'):
+            if "\\" in value.split('"')[1] if value.count('"') >= 2 else "\\" in value:
+                raise GainFileError("FB_ERR_SYNTAX", f"line {n}: escapes are outside the subset")
+            continue
+        if value in ("true", "false"):
+            continue
+        body = value.split("#", 1)[0].strip().strip("[]")
+        for token in filter(None, (t.strip() for t in body.split(","))):
+            if token[0] in "+-0123456789in" and not _DECIMAL.match(token):
+                raise GainFileError("FB_ERR_SYNTAX", f"line {n}: {token!r} is not a decimal "
+                                    "number")
+
+
+def _is_hex64(s: str) -> bool:
+    return len(s) == 64 and all(c in "0123456789abcdef" for c in s)
 
 
 def _check_type(section, key, value, kind, n):
@@ -378,72 +467,52 @@ def _check_type(section, key, value, kind, n):
         raise GainFileError("FB_ERR_TYPE", f"{section}.{key}: wrong type or length")
 
 
-def _check_finite(doc, layout):
-    for section, spec in layout.items():
-        for key, (kind, n) in spec.items():
-            if kind != "f":
-                continue
-            values = doc[section][key] if n else [doc[section][key]]
-            for j, x in enumerate(values):
-                if not math.isfinite(x):
-                    raise GainFileError("FB_ERR_NONFINITE", f"{section}.{key}[{j}] is {x}")
+# ---- the meaning: GAIN_RULES of fivebar_jax.spec.layout, one function per rule ------------------
+
+def _values(doc, section, key):
+    v = doc[section][key]
+    return v if isinstance(v, list) else [v]
 
 
-def _invalid(msg):
-    return GainFileError("FB_ERR_INVALID_VALUE", msg)
+def _rule_finite(doc, file_layout):
+    for section, key in file_layout.keys():
+        if key.kind != "f":
+            continue
+        for j, x in enumerate(_values(doc, section.name, key.name)):
+            if not math.isfinite(x):
+                raise GainFileError("FB_ERR_NONFINITE", f"{section.name}.{key.name}[{j}] is {x}")
 
 
-def _check_model(model: dict, act: dict) -> None:
-    """fb_validate_model: the ranges of params.validate_params, with the loader's code."""
-    rules = [("model", model, "lengths", ">0"), ("model", model, "mass", ">0"),
-             ("model", model, "inertia", ">=0"), ("model", model, "com_distance", ">=0"),
-             ("model", model, "payload_mass", ">=0"),
-             ("actuators", act, "gear_ratio", ">0"), ("actuators", act, "efficiency", "(0,1]"),
-             ("actuators", act, "torque_constant", ">0"), ("actuators", act, "torque_limit", ">0"),
-             ("actuators", act, "encoder_counts", ">0"), ("actuators", act, "armature", ">=0"),
-             ("actuators", act, "viscous", ">=0"), ("actuators", act, "coulomb", ">=0"),
-             ("actuators", act, "stribeck_static", ">=0"),
-             ("actuators", act, "stribeck_velocity", ">0"),
-             ("actuators", act, "coulomb_smoothing", ">0")]
-    for section, d, key, rule in rules:
-        values = d[key] if isinstance(d[key], list) else [d[key]]
-        for j, x in enumerate(values):
-            ok = {">0": x > 0, ">=0": x >= 0, "(0,1]": 0 < x <= 1}[rule]
-            if not ok:
-                raise _invalid(f"{section}.{key}[{j}] = {x}: must be {rule}")
-    lengths = model["lengths"]
-    if lengths[0] > sum(lengths[1:]):
-        raise _invalid(f"model.lengths: base L1 = {lengths[0]} longer than the other links "
-                       "together")
-    if tuple(model["working_mode"]) not in ((-1, 1), (1, -1), (1, 1), (-1, -1)):
-        raise _invalid(f"model.working_mode = {model['working_mode']}: each must be -1 or 1")
-    if model["assembly_mode"] not in (-1, 1):
-        raise _invalid(f"model.assembly_mode = {model['assembly_mode']}: must be -1 or 1")
-
-
-def stability_margins(kp, kv, ki) -> list:
-    """kv kp / ki per joint (Routh-Hurwitz of s^3 + kv s^2 + kp s + ki holds iff > 1; inf when
-    ki = 0)."""
-    return [float("inf") if i == 0 else v * p / i
-            for p, v, i in zip(_floats(kp), _floats(kv), _floats(ki))]
-
-
-def _validate_gain_sections(doc: dict) -> None:
-    """fb_validate_gain_file, in its order (first refusal wins)."""
-    _check_finite(doc, GAIN_LAYOUT)
-    g, c, lim, act = doc["gains"], doc["controller"], doc["limits"], doc["actuators"]
+def _rule_gain_signs(doc, _):
+    g = doc["gains"]
     for j in range(2):
         for key, ok, rule in (("kp", g["kp"][j] > 0, "> 0"), ("kv", g["kv"][j] > 0, "> 0"),
                               ("ki", g["ki"][j] >= 0, ">= 0")):
             if not ok:
                 raise GainFileError("FB_ERR_NONPOSITIVE_GAIN",
                                     f"gains.{key}[{j}] = {g[key][j]} must be {rule}")
+
+
+def _gains(doc) -> Gains:
+    g = doc["gains"]
+    return Gains(**{k: np.asarray(g[k], dtype=float) for k in ("kp", "kv", "ki")})
+
+
+def _rule_continuous_stability(doc, _):
+    from fivebar_jax import stability
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        ratio = stability.routh_ratio(_gains(doc))
     for j in range(2):
-        kv, kp, ki = g["kv"][j], g["kp"][j], g["ki"][j]
-        if not kv * kp > ki:
+        if not ratio[j] < 1.0:
+            g = doc["gains"]
             raise GainFileError("FB_ERR_UNSTABLE_GAINS",
-                                f"joint {(2, 5)[j]}: kv*kp = {kv * kp} <= ki = {ki} "
-                                "(s^3 + kv s^2 + kp s + ki is not Hurwitz)")
+                                f"joint {(2, 5)[j]}: kv*kp = {g['kv'][j] * g['kp'][j]} <= ki = "
+                                f"{g['ki'][j]} (s^3 + kv s^2 + kp s + ki is not Hurwitz)")
+
+
+def _rule_rating(doc, _):
+    act, lim = doc["actuators"], doc["limits"]
     for j in range(2):
         if act["torque_limit"][j] > RATED_TORQUE_NM * (1.0 + RATING_TOLERANCE):
             raise GainFileError("FB_ERR_LIMIT_EXCEEDS_ACTUATOR",
@@ -453,53 +522,122 @@ def _validate_gain_sections(doc: dict) -> None:
             raise GainFileError("FB_ERR_LIMIT_EXCEEDS_ACTUATOR",
                                 f"limits.max_velocity[{j}] = {lim['max_velocity'][j]} rad/s > "
                                 f"rated {RATED_VELOCITY_RAD_S:.6g} rad/s")
-    if not 0 < c["rate_hz"] <= 20000:
-        raise _invalid(f"controller.rate_hz = {c['rate_hz']}: must be in (0, 20000]")
-    if not c["velocity_cutoff_hz"] >= 0:
-        raise _invalid(f"controller.velocity_cutoff_hz = {c['velocity_cutoff_hz']}: must be >= 0 "
-                       "(0: no filter)")
-    if c["delay_ticks"] not in (0, 1):
-        raise _invalid(f"controller.delay_ticks = {c['delay_ticks']}: must be 0 or 1")
-    if not c["integral_limit"] > 0:
-        raise _invalid(f"controller.integral_limit = {c['integral_limit']}: must be > 0")
+
+
+def _name_ok(s: str) -> bool:
+    return 0 < len(s) and all(c.isascii() and (c.isalnum() or c in "_.-") for c in s)
+
+
+def _rule_ranges(doc, file_layout):
+    for section, key in file_layout.keys():
+        where = f"{section.name}.{key.name}"
+        if key.kind == "s":
+            v = doc[section.name][key.name]
+            if key.form == "name" and not _name_ok(v):
+                raise _invalid(f"{where} = {v!r}: must be 1 to {STR_MAX} of A-Z a-z 0-9 _ . -")
+            if key.form == "hex64" and not _is_hex64(v):
+                raise _invalid(f"{where}: must be 64 lowercase hex digits")
+            continue
+        if key.range is None:
+            continue
+        for j, x in enumerate(_values(doc, section.name, key.name)):
+            if not key.range.contains(x):
+                unit = "" if key.unit == "-" else f" {key.unit}"
+                raise _invalid(f"{where}[{j}] = {x!r}: must be {key.range.describe()}{unit}")
+
+
+def _rule_geometry(doc, _):
+    lengths = doc["model"]["lengths"]
+    if lengths[0] > sum(lengths[1:]):
+        raise _invalid(f"model.lengths: base L1 = {lengths[0]} longer than the other links "
+                       "together")
+
+
+def _rule_saturation_on(doc, _):
+    if doc["controller"]["saturate"] is not True:
+        raise GainFileError("FB_ERR_SATURATION_OFF",
+                            "controller.saturate = false: torques would exceed torque_limit")
+
+
+def _rule_rate_matches_tuning(doc, _):
+    c = doc["controller"]
+    if c["rate_hz"] != c["tuned_rate_hz"]:
+        raise GainFileError("FB_ERR_RATE_MISMATCH", f"controller.rate_hz = {c['rate_hz']:g} Hz "
+                            f"but the gains were tuned for {c['tuned_rate_hz']:g} Hz")
+
+
+def _config(doc) -> ControllerConfig:
+    c = doc["controller"]
+    return ControllerConfig(rate_hz=float(c["rate_hz"]), quantize=bool(c["quantize"]),
+                            velocity_cutoff_hz=(float(c["velocity_cutoff_hz"])
+                                                if c["velocity_cutoff_hz"] > 0 else None),
+                            delay_ticks=int(c["delay_ticks"]),
+                            integral_limit=float(c["integral_limit"]),
+                            saturate=bool(c["saturate"]))
+
+
+def _rule_sampled_data_stability(doc, _):
+    from fivebar_jax import stability
+
+    config = _config(doc)
+    ok = stability.joints_stable(_gains(doc), config, spec_layout.SAMPLED_DATA_MIN_DECAY_RATE)
     for j in range(2):
-        if not lim["max_velocity"][j] > 0:
-            raise _invalid(f"limits.max_velocity[{j}] = {lim['max_velocity'][j]}: must be > 0")
-    if not 0 < lim["singularity_margin"] < 1:
-        raise _invalid(f"limits.singularity_margin = {lim['singularity_margin']}: must be in "
-                       "(0, 1)")
-    _check_model(doc["model"], act)
+        if not ok[j]:
+            g = doc["gains"]
+            raise GainFileError(
+                "FB_ERR_SAMPLED_DATA_UNSTABLE",
+                f"joint {(2, 5)[j]}: kp {g['kp'][j]:g}, kv {g['kv'][j]:g}, ki {g['ki'][j]:g} "
+                f"unstable at {config.rate_hz:g} Hz (delay {config.delay_ticks}, cut-off "
+                f"{config.velocity_cutoff_hz or 0:g} Hz): a discrete pole beyond "
+                f"{stability.max_spectral_radius(config, spec_layout.SAMPLED_DATA_MIN_DECAY_RATE):.9f}")
+
+
+def _rule_model_hash(doc, _):
+    actual = spec_layout.model_sha256(doc)
+    given = doc["robot"]["model_sha256"]
+    if actual != given:
+        raise GainFileError("FB_ERR_MODEL_HASH", f"robot.model_sha256 = {given[:12]}..., the "
+                            f"model's values hash to {actual[:12]}...")
+
+
+RULES = {"finite": _rule_finite, "gain_signs": _rule_gain_signs,
+         "continuous_stability": _rule_continuous_stability, "rating": _rule_rating,
+         "ranges": _rule_ranges, "geometry": _rule_geometry,
+         "saturation_on": _rule_saturation_on, "rate_matches_tuning": _rule_rate_matches_tuning,
+         "sampled_data_stability": _rule_sampled_data_stability, "model_hash": _rule_model_hash}
+assert set(RULES) == {r.name for r in spec_layout.GAIN_RULES}, "a rule of the spec lacks code"
+
+
+def validate_sections(doc: dict, file_layout=spec_layout.GAIN_FILE) -> None:
+    """The file's rules (``file_layout.rules``) in order, first refusal wins: GainFileError
+    with the rule's code. ``doc``: {section: {key: value}} of well-typed values."""
+    for rule in file_layout.rules:
+        RULES[rule.name](doc, file_layout)
+
+
+def _invalid(msg):
+    return GainFileError("FB_ERR_INVALID_VALUE", msg)
 
 
 def _params_from_sections(doc: dict) -> FiveBarParams:
-    m = doc["model"]
-    d = {"schema": "fivebar-params/1", **{k: m[k] for k in m if k not in ("working_mode",
-                                                                         "assembly_mode")},
-         "working_mode": m["working_mode"], "assembly_mode": m["assembly_mode"],
-         "actuators": doc["actuators"]}
+    d = {"schema": "fivebar-params/1", **doc["model"], "actuators": doc["actuators"]}
     try:
         return params_from_dict(d)
-    except ParamsError as exc:  # the checks above should have caught it first
+    except ParamsError as exc:  # the rules above should have caught it first
         raise _invalid(str(exc)) from None
 
 
 def _gain_file_from_sections(doc: dict, digest: str) -> GainFile:
     import jax.numpy as jnp
 
-    c = doc["controller"]
-    config = ControllerConfig(rate_hz=float(c["rate_hz"]), quantize=bool(c["quantize"]),
-                              velocity_cutoff_hz=(float(c["velocity_cutoff_hz"])
-                                                  if c["velocity_cutoff_hz"] > 0 else None),
-                              delay_ticks=int(c["delay_ticks"]),
-                              integral_limit=float(c["integral_limit"]),
-                              saturate=bool(c["saturate"]))
     g = doc["gains"]
     gains = Gains(**{k: jnp.asarray(np.asarray(g[k], dtype=float)) for k in ("kp", "kv", "ki")})
-    lim = doc["limits"]
-    limits = Limits(max_velocity=tuple(float(x) for x in lim["max_velocity"]),
-                    singularity_margin=float(lim["singularity_margin"]))
-    return GainFile(params=_params_from_sections(doc), gains=gains, config=config,
-                    limits=limits, provenance=dict(doc["provenance"]), sha256=digest)
+    limits = Limits(**{k: tuple(v) if isinstance(v, list) else v
+                       for k, v in doc["limits"].items()})
+    return GainFile(params=_params_from_sections(doc), gains=gains, config=_config(doc),
+                    limits=limits, provenance=dict(doc["provenance"]),
+                    robot_name=doc["robot"]["name"],
+                    tuned_rate_hz=float(doc["controller"]["tuned_rate_hz"]), sha256=digest)
 
 
 # ---- other forms: C header, ros2_control YAML -------------------------------------------------
@@ -523,18 +661,25 @@ def _c_init(v) -> str:
 
 def render_c_header(gf: GainFile, name: str = "FIVEBAR_GAINS") -> str:
     """A C header with the gain file's values as ``static const fb_gain_file NAME`` (C99
-    designated initializers), for builds without a file system; check it at start-up with
-    fb_validate_gain_file(&NAME, &err)."""
+    designated initializers, members as the layout's c_path), for builds without a file
+    system; check it at start-up with fb_validate_gain_file(&NAME, &err)."""
     s = gain_file_sections(gf)
-    text = render_gain_file(gf)
-    digest = _checksum_of(text)
+    digest = _checksum_of(render_gain_file(gf))
     guard = f"{name}_H"
 
-    def block(section, keys, indent="    "):
-        lines = [f"{indent}    .{k} = {_c_init(v)}," for k, v in keys.items()]
-        return "\n".join(lines)
+    def block(section, depth):
+        pad = "    " * depth
+        lines = [f"{pad}.{k} = {_c_init(v)}," for k, v in s[section.name].items()]
+        for child in spec_layout.GAIN_FILE.sections:
+            parent, _, member = child.c_path.rpartition(".")
+            if parent == section.c_path:
+                lines += [f"{pad}.{member} = {{", *block(child, depth + 1), f"{pad}}},"]
+        return lines
 
-    model = dict(s["model"])
+    body = []
+    for section in spec_layout.GAIN_FILE.sections:
+        if "." not in section.c_path:
+            body += [f"    .{section.c_path} = {{", *block(section, 2), "    },"]
     return "\n".join([
         f"/* Generated by fivebar export (gain file sha256 {digest}). Do not edit:",
         "   export again. The same values as the gain file, as static data. */",
@@ -543,13 +688,7 @@ def render_c_header(gf: GainFile, name: str = "FIVEBAR_GAINS") -> str:
         '#include "fivebar/fivebar.h"',
         f'#define {name}_SHA256 "{digest}"',
         f"static const fb_gain_file {name} = {{",
-        "    .provenance = {", block("provenance", s["provenance"]), "    },",
-        "    .controller = {", block("controller", s["controller"]), "    },",
-        "    .gains = {", block("gains", s["gains"]), "    },",
-        "    .limits = {", block("limits", s["limits"]), "    },",
-        "    .model = {", block("model", model),
-        "        .act = {", block("actuators", s["actuators"], "        "), "        },",
-        "    },",
+        *body,
         "};",
         f"#endif /* {guard} */",
         "",
@@ -580,23 +719,35 @@ def write_ros2_yaml(path, gf: GainFile, node: str = "fivebar_ctc_controller") ->
     write_text_atomic(path, render_ros2_yaml(gf, node))
 
 
+def stability_margins(kp, kv, ki) -> list:
+    """kv kp / ki per joint (the continuous loop is stable iff > 1; inf when ki = 0)."""
+    return [float("inf") if i == 0 else v * p / i
+            for p, v, i in zip(_floats(kp), _floats(kv), _floats(ki))]
+
+
 def summary(gf: GainFile) -> dict:
     """JSON-ready summary of a gain file."""
-    return {"schema": SCHEMA, "sha256": gf.sha256, "gains": gf.gains.to_dict(),
+    from fivebar_jax import stability
+
+    return {"schema": SCHEMA, "sha256": gf.sha256, "robot": gf.robot_name,
+            "gains": gf.gains.to_dict(),
             "stability_margin_kvkp_over_ki": stability_margins(gf.gains.kp, gf.gains.kv,
                                                                gf.gains.ki),
+            "spectral_radius": stability.spectral_radius(gf.gains, gf.config).tolist(),
             "rate_hz": gf.config.rate_hz,
+            "tuned_rate_hz": gf.config.rate_hz if gf.tuned_rate_hz is None else gf.tuned_rate_hz,
             "torque_limit": _floats(gf.params.actuators.torque_limit),
-            "max_velocity": list(gf.limits.max_velocity),
-            "singularity_margin": gf.limits.singularity_margin,
+            "limits": _limits_section(gf.limits),
             "provenance": gf.provenance}
 
 
 __all__ = [
-    "SCHEMA", "PLANT_SCHEMA", "RATED_TORQUE_NM", "RATED_VELOCITY_RAD_S", "ERROR_CODES",
-    "GainFileError", "Limits", "GainFile", "make_gain_file", "make_provenance",
+    "SCHEMA", "PLANT_SCHEMA", "ROBOT_SCHEMA", "RATED_TORQUE_NM", "RATED_VELOCITY_RAD_S",
+    "ERROR_CODES", "GainFileError", "Limits", "GainFile", "make_gain_file", "make_provenance",
     "write_gain_file", "read_gain_file", "parse_gain_file", "render_gain_file",
-    "write_plant_file", "read_plant_file", "render_c_header", "write_c_header",
+    "write_plant_file", "read_plant_file", "write_robot_file", "read_robot_file",
+    "render_robot_file", "check_robot", "render_c_header", "write_c_header",
     "render_ros2_yaml", "write_ros2_yaml", "render_sections", "stamp_checksum",
-    "stability_margins", "summary", "gain_file_sections",
+    "stability_margins", "summary", "gain_file_sections", "model_sections", "robot_section",
+    "validate_sections", "RULES",
 ]

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fivebar_jax.atomic import write_json_atomic
+from fivebar_jax.spec.ranges import PHYSICAL_RANGES
 
 SCHEMA = "fivebar-params/1"
 
@@ -187,7 +188,8 @@ def validate_params(p: FiveBarParams) -> FiveBarParams:
     """Raise ParamsError naming the first bad field; return ``p`` unchanged when valid.
 
     Checks shapes, finiteness, signs, efficiency in (0, 1], an assemblable geometry
-    (each leg and the base can close the loop) and the static modes.
+    (each leg and the base can close the loop), the static modes and the physical range of
+    every value (fivebar_jax.spec.ranges.PHYSICAL_RANGES, the gain file's ranges too).
     """
     values = {name: getattr(p, name) for name in _ROBOT_SHAPES}
     values.update({name: getattr(p.actuators, name) for name in _ACTUATOR_FIELDS})
@@ -217,6 +219,12 @@ def validate_params(p: FiveBarParams) -> FiveBarParams:
                           f"got {p.working_mode}")
     if p.assembly_mode not in (-1, 1):
         raise ParamsError(f"params.assembly_mode: expected -1 or 1, got {p.assembly_mode}")
+    for name, value in values.items():
+        rng, unit = PHYSICAL_RANGES[name]
+        arr = np.asarray(value, dtype=float).ravel()
+        if not all(rng.contains(x) for x in arr):
+            raise ParamsError(f"params.{name}: {arr.tolist()} outside the physical range "
+                              f"[{rng.lo:g}, {rng.hi:g}] {unit} (fivebar_jax.spec.ranges)")
     return p
 
 

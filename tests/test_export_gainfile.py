@@ -46,7 +46,7 @@ def test_round_trip_is_exact(tmp_path):
     # plain TOML for any reader, with the checksum over every byte before [checksum]
     text = path.read_text()
     doc = tomllib.loads(text)
-    assert doc["schema"] == "fivebar-gains/1"
+    assert doc["schema"] == "fivebar-gains/2"
     assert list(doc)[-1] == "checksum"
     body = text[:text.index("\n[checksum]") + 1]
     assert doc["checksum"]["sha256"] == hashlib.sha256(body.encode()).hexdigest()
@@ -102,7 +102,7 @@ def test_edited_file_fails_the_checksum(tmp_path):
 
 
 def test_error_codes_match_the_c_header():
-    header = open(os.path.join(RUNTIME, "include", "fivebar", "fivebar.h")).read()
+    header = open(os.path.join(RUNTIME, "include", "fivebar", "generated_schema.h")).read()
     pairs = re.findall(r"\bFB_((?:ERR_[A-Z_]*[A-Z]|OK)) = (\d+)", header)
     enum = {f"FB_{name}": int(v) for name, v in pairs}
     assert enum == gfm.ERROR_CODES
@@ -124,29 +124,101 @@ def test_committed_corpus_is_what_the_generator_writes():
             assert f.read() == text.encode("latin-1"), f"{path} is stale: run make_corpus.py"
 
 
-# The Python reader uses tomllib, which reads all of TOML; the C loader reads the subset that
-# the writer emits. These corpus files sit in the difference and are refused differently.
-PYTHON_READS_DIFFERENTLY = {
-    "syntax_hex_number.toml": "FB_OK",           # 0x64 is TOML, not in the runtime's subset
-    "syntax_escape_in_string.toml": "FB_OK",     # "\t" escapes likewise
-    "duplicate_key.toml": "FB_ERR_SYNTAX",       # tomllib reports duplicates as syntax
-    "duplicate_section.toml": "FB_ERR_SYNTAX",
-}
+def _expected_corpus():
+    return dict(line.split() for line in open(os.path.join(CORPUS, "EXPECTED"))
+                if line.strip() and not line.startswith("#"))
+
+
+def _python_code(path) -> str:
+    name = os.path.basename(path)
+    reader = (gfm.read_plant_file if name.startswith("plant_") else
+              gfm.read_robot_file if name.startswith("robot_") else gfm.read_gain_file)
+    try:
+        reader(path)
+        return "FB_OK"
+    except gfm.GainFileError as exc:
+        return exc.code
 
 
 def test_python_reader_refuses_the_corpus_with_the_c_codes():
-    expected = dict(line.split() for line in open(os.path.join(CORPUS, "EXPECTED"))
-                    if line.strip() and not line.startswith("#"))
-    assert len(expected) >= 60
-    assert all(expected[name] != code for name, code in PYTHON_READS_DIFFERENTLY.items())
-    for name, code in expected.items():
-        reader = gfm.read_plant_file if name.startswith("plant_") else gfm.read_gain_file
-        try:
-            reader(os.path.join(CORPUS, name))
-            got = "FB_OK"
-        except gfm.GainFileError as exc:
-            got = exc.code
-        assert got == PYTHON_READS_DIFFERENTLY.get(name, code), name
+    """Every corpus file (the grammar's cases and one per key, defect and rule of the spec)
+    with the code its manifest states; tests/test_export_runtime.py holds fivebar-rt check to
+    the same manifest."""
+    expected = _expected_corpus()
+    assert len(expected) >= 300
+    codes = set(expected.values())
+    assert codes == set(gfm.ERROR_CODES) - {"FB_ERR_IO", "FB_ERR_NOT_REGULAR_FILE",
+                                            "FB_ERR_WRONG_ROBOT"}, "a code without a case"
+    wrong = {name: (code, _python_code(os.path.join(CORPUS, name)))
+             for name, code in expected.items()}
+    wrong = {k: v for k, v in wrong.items() if v[0] != v[1]}
+    assert not wrong
+
+
+def test_the_generated_files_are_what_the_spec_gives(tmp_path):
+    """python -m fivebar_jax.export.codegen into a temporary folder gives the checked-in C
+    header and tables, the fuzz dictionary and the corpus byte for byte."""
+    from fivebar_jax.export import codegen
+
+    assert codegen.main(["--out", str(tmp_path)]) == 0
+    written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
+    assert len(written) > 300 and "include/fivebar/generated_schema.h" in written
+    stale = [rel for rel in written
+             if (tmp_path / rel).read_bytes() != open(os.path.join(RUNTIME, rel), "rb").read()]
+    assert not stale, f"stale: {stale[:5]} (run python -m fivebar_jax.export.codegen)"
+    # and nothing in the corpus folder that the generator does not write
+    on_disk = {f"tests/corpus/{n}" for n in os.listdir(CORPUS)}
+    assert on_disk <= set(written)
+
+
+def test_every_rule_of_the_spec_is_implemented_in_c_and_python():
+    from fivebar_jax.spec import layout
+
+    c = open(os.path.join(RUNTIME, "src", "gainfile.c")).read()
+    for rule in layout.GAIN_RULES:
+        assert f"case FB_RULE_{rule.name.upper()}:" in c, rule.name
+    assert set(gfm.RULES) == {r.name for r in layout.GAIN_RULES}
+
+
+def test_no_hand_kept_copy_of_the_codes_or_the_layout():
+    """The C sources take codes, names, key tables and structs from the generated header."""
+    header = open(os.path.join(RUNTIME, "include", "fivebar", "fivebar.h")).read()
+    loader = open(os.path.join(RUNTIME, "src", "gainfile.c")).read()
+    for name in ("fb_model", "fb_actuators", "fb_gains", "fb_config", "fb_limits",
+                 "fb_gain_file", "fb_status", "fb_fault"):
+        assert f"}} {name};" not in header, name
+    assert "FB_ERR_IO = " not in header and "FB_RATED_TORQUE_NM 1.7" not in header
+    assert '"FB_ERR_IO"' not in loader and '"rate_hz"' not in loader and "kp[" not in "".join(
+        ln for ln in loader.splitlines() if "offsetof" in ln)
+
+
+@pytest.mark.parametrize("kind", ["directory", "fifo"])
+def test_reader_refuses_non_regular_files_without_blocking(tmp_path, kind):
+    path = tmp_path / "gains.toml"
+    if kind == "directory":
+        path.mkdir()
+    else:
+        os.mkfifo(path)
+    with pytest.raises(gfm.GainFileError) as info:
+        gfm.read_gain_file(path)  # a FIFO without a writer: would block in open() or read()
+    assert info.value.code == "FB_ERR_NOT_REGULAR_FILE"
+
+
+def test_robot_identity_round_trip(tmp_path):
+    gf = _gain_file()
+    robot = tmp_path / "robot.toml"
+    gfm.write_robot_file(robot, gf.params, name="fivebar")
+    identity = gfm.read_robot_file(robot)
+    gfm.check_robot(gf, identity)
+    other = gfm.read_robot_file(robot) | {"name": "other"}
+    with pytest.raises(gfm.GainFileError) as info:
+        gfm.check_robot(gf, other)
+    assert info.value.code == "FB_ERR_WRONG_ROBOT"
+    heavier = gf.params.replace(payload_mass=jnp.array(0.3))
+    gfm.write_robot_file(robot, heavier, name="fivebar")
+    with pytest.raises(gfm.GainFileError, match="model") as info:
+        gfm.check_robot(gf, gfm.read_robot_file(robot))
+    assert info.value.code == "FB_ERR_WRONG_ROBOT"
 
 
 def test_c_header_and_ros2_yaml_carry_the_same_values():
@@ -204,6 +276,27 @@ def test_fivebar_export_refuses_bad_gains_and_writes_nothing(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["gains.json", "params.json"]
 
 
+@pytest.mark.parametrize("options, gains_doc, code", [
+    (["--rate", "100"], {}, "FB_ERR_RATE_MISMATCH"),  # tuned (by default) for 1 kHz
+    (["--no-saturate"], {}, "FB_ERR_SATURATION_OFF"),
+    ([], {"kv": [3000.0, 500.0]}, "FB_ERR_SAMPLED_DATA_UNSTABLE"),  # kv dt = 3
+    ([], {"controller": {"rate_hz": 100.0}}, "FB_ERR_SAMPLED_DATA_UNSTABLE"),
+    (["--singularity-margin", "1e-300"], {}, "FB_ERR_INVALID_VALUE"),
+    (["--robot-name", "my robot"], {}, "FB_ERR_INVALID_VALUE"),
+])
+def test_fivebar_export_refuses_what_the_runtime_refuses(tmp_path, capsys, options, gains_doc,
+                                                         code):
+    params, gains = _write_inputs(tmp_path, {"kp": [100.0, 100.0], "kv": [500.0, 500.0],
+                                             "ki": [10.0, 10.0]} | gains_doc)
+    out = tmp_path / "g.toml"
+    rc = cli.main(["export", "--params", str(params), "--gains", str(gains), "--out", str(out),
+                   *options])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("fivebar export: error:") and f"[{code}]" in err
+    assert len(err.splitlines()) == 1
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("gains_text, needle", [
     ('{"kp": [1.0, 1.0], "kv": [1.0, 1.0]}', "ki"),
     ('{"kp": [1.0, 1.0], "kv": [1.0, 1.0], "ki": [0.0]}', "2 values"),
@@ -217,3 +310,13 @@ def test_fivebar_export_bad_gains_file(tmp_path, capsys, gains_text, needle):
     err = capsys.readouterr().err
     assert rc == 2 and needle in err
     assert not (tmp_path / "g.toml").exists()
+
+
+@pytest.mark.parametrize("field, value", [("mass", [1e6, 0.196, 0.194, 0.079]),
+                                          ("lengths", [0.2, 1e-9, 0.3, 0.3, 0.15]),
+                                          ("gravity", [0.0, -1e6])])
+def test_validate_params_reads_the_physical_ranges_of_the_spec(field, value):
+    from fivebar_jax.params import ParamsError, validate_params
+
+    with pytest.raises(ParamsError, match="outside the physical range"):
+        validate_params(_params().replace(**{field: jnp.array(value)}))

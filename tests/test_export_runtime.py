@@ -7,6 +7,7 @@ build, and a bounded fuzzing run of the loader.
 The runtime is built once per module (Release) into a temporary folder."""
 
 import json
+import pathlib
 import re
 import shutil
 import subprocess
@@ -167,7 +168,7 @@ def _jax_step(p, g, cfg, rows):
 @pytest.mark.parametrize("config", [
     dict(),                                                     # the robot's default
     dict(velocity_cutoff_hz=80.0, delay_ticks=1, integral_limit=0.02),
-    dict(quantize=False, saturate=False),
+    dict(quantize=False),  # saturate = false is refused by both validators (FB_ERR_SATURATION_OFF)
 ])
 def test_controller_tick_equals_jax_in_every_branch(build, tmp_path, config):
     _, rt = build
@@ -394,20 +395,108 @@ def test_safe_state_on_lost_encoder(build, tmp_path):
     assert "safe state" in res["stderr"]
 
 
-def test_runtime_refuses_each_corpus_file_with_its_code(build):
+def _c_check(rt, path):
+    name = pathlib.Path(path).name
+    flag = ("--plant" if name.startswith("plant_") else "--robot" if name.startswith("robot_")
+            else "--gains")
+    proc = subprocess.run([str(rt), "check", flag, str(path)], capture_output=True, text=True,
+                          timeout=10)
+    code = proc.stdout.split(":")[0].strip()
+    assert proc.returncode == gfm.ERROR_CODES[code], (name, proc.stdout)
+    return code
+
+
+def test_runtime_and_python_give_each_corpus_file_its_code(build):
+    """fivebar-rt check (C) and the reader `fivebar export` validates with (Python) give every
+    file of the corpus (hundreds: the grammar's cases, one per key, defect and rule of the
+    spec) the code of its manifest: the two cannot disagree on a file."""
     _, rt = build
     expected = dict(line.split() for line in open(CORPUS / "EXPECTED")
                     if line.strip() and not line.startswith("#"))
+    assert len(expected) >= 300
+    disagree = {}
     for name, code in expected.items():
-        flag = "--plant" if name.startswith("plant_") else "--gains"
-        proc = subprocess.run([str(rt), "check", flag, str(CORPUS / name)], capture_output=True,
-                              text=True, timeout=10)
-        assert proc.returncode == gfm.ERROR_CODES[code], (name, proc.stdout)
-        assert proc.stdout.startswith(code), (name, proc.stdout)
+        c, py = _c_check(rt, CORPUS / name), _python_code(CORPUS / name)
+        if not c == py == code:
+            disagree[name] = (code, c, py)
+    assert not disagree
     # and a refusal as the runner reports it
     with pytest.raises(gfm.GainFileError) as info:
-        runner.eval_torques(rt, CORPUS / "unstable_gains.toml", np.zeros((1, 12)))
+        runner.eval_torques(rt, CORPUS / "rule.unstable_gains.toml", np.zeros((1, 12)))
     assert info.value.code == "FB_ERR_UNSTABLE_GAINS"
+
+
+def _python_code(path):
+    name = pathlib.Path(path).name
+    reader = (gfm.read_plant_file if name.startswith("plant_") else
+              gfm.read_robot_file if name.startswith("robot_") else gfm.read_gain_file)
+    try:
+        reader(path)
+        return "FB_OK"
+    except gfm.GainFileError as exc:
+        return exc.code
+
+
+def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
+    """The C rule (roots of the characteristic polynomial, an independent derivation of the
+    poles) against the Python one (eigenvalues of closed_loop_matrix, stability.joints_stable)
+    on 20,000 random gain sets, rates, filters and delays spread across the boundary."""
+    from fivebar_jax import stability
+
+    _, rt = build
+    rng = np.random.default_rng(19)
+    n = 20_000
+    rate = rng.choice([100.0, 250.0, 500.0, 1000.0, 2000.0, 4000.0], n)
+    kv = 10.0 ** rng.uniform(0, 4.5, n)
+    kp = 10.0 ** rng.uniform(0, 7, n)
+    ki = np.where(rng.random(n) < 0.2, 0.0, kv * kp * 10.0 ** rng.uniform(-6, 0, n))
+    cutoff = np.where(rng.random(n) < 0.5, 0.0, 10.0 ** rng.uniform(1, 3.3, n))
+    delay = rng.integers(0, 2, n).astype(float)
+    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay])
+    text = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks\n" + "\n".join(
+        ",".join(repr(float(x)) for x in r) for r in rows) + "\n"
+    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
+                          timeout=60, check=True)
+    c = np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
+    py, margin = np.zeros(n, bool), np.zeros(n)
+    for i in range(n):
+        cfg = ctl.ControllerConfig(rate_hz=rate[i], velocity_cutoff_hz=cutoff[i] or None,
+                                   delay_ticks=int(delay[i]))
+        g = ctl.Gains(kp=np.full(2, kp[i]), kv=np.full(2, kv[i]), ki=np.full(2, ki[i]))
+        py[i] = stability.joints_stable(g, cfg)[0] and ki[i] < kv[i] * kp[i]
+        margin[i] = abs(stability.spectral_radius(g, cfg)[0] / stability.max_spectral_radius(cfg)
+                        - 1.0)
+    assert 0.2 < py.mean() < 0.8  # both outcomes, many times
+    # the two derivations give the slow poles to ~1e-10: rows within 1e-8 of the bound are
+    # not a disagreement of the rules
+    clear = margin > 1e-8
+    assert clear.mean() > 0.999
+    assert np.array_equal(c[clear], py[clear]), np.flatnonzero(c[clear] != py[clear])[:10]
+
+
+def test_runtime_checks_the_robot_and_refuses_fifos(build, tmp_path):
+    import os
+
+    _, rt = build
+    robot = tmp_path / "robot.toml"
+    gf = gfm.read_gain_file(VALID)
+    gfm.write_robot_file(robot, gf.params, name=gf.robot_name)
+    run = lambda *a: subprocess.run([str(rt), *a], capture_output=True, text=True,  # noqa
+                                    timeout=10)
+    assert run("check", "--gains", str(VALID), "--robot", str(robot)).returncode == 0
+    gfm.write_robot_file(robot, gf.params, name="another-robot")
+    proc = run("check", "--gains", str(VALID), "--robot", str(robot))
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_WRONG_ROBOT"], proc.stdout
+    proc = run("run", "--gains", str(VALID), "--robot", str(robot), "--fast", "--duration", "0.1")
+    assert proc.returncode == 2 and "FB_ERR_WRONG_ROBOT" in proc.stderr
+    proc = run("run", "--gains", str(VALID), "--backend", "epos2", "--duration", "0.1")
+    assert proc.returncode == 2 and "--robot" in proc.stderr
+    fifo = tmp_path / "gains.toml"
+    os.mkfifo(fifo)
+    proc = run("check", "--gains", str(fifo))  # no writer: a blocking open would hang here
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_NOT_REGULAR_FILE"], proc.stdout
+    proc = run("check", "--gains", str(tmp_path))
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_NOT_REGULAR_FILE"], proc.stdout
 
 
 def test_generated_c_header_compiles_and_equals_the_file(build, tmp_path, gain_file):

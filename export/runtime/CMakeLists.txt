@@ -34,7 +34,7 @@ endif()
 # ---- the controller library: no allocation and no I/O outside the loader ----
 add_library(fivebar STATIC
   src/kinematics.c src/dynamics.c src/control.c src/plant.c src/trajectory.c
-  src/gainfile.c src/sha256.c)
+  src/gainfile.c src/sha256.c src/generated_schema.c)
 target_include_directories(fivebar PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(fivebar PUBLIC m)
 

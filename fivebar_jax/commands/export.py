@@ -13,6 +13,7 @@ OUT_summary.json (values, stability margins kv kp / ki, provenance).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 from fivebar_jax.commands._controller import (RUNTIME_DEFAULTS, add_controller_arguments,
@@ -32,13 +33,17 @@ def add_arguments(p):
                    help="safety monitor: raw encoder velocity limit [rad/s] (default: rating)")
     p.add_argument("--singularity-margin", type=float,
                    help="safety monitor: |sin| singularity measure limit (default 0.05)")
+    p.add_argument("--robot-name", default="fivebar",
+                   help="the robot's name in the file's identity (fivebar-rt --robot checks it)")
 
 
 def _config(d: dict, args):
+    """(the ControllerConfig to export, the rate the gains were tuned for)."""
     from fivebar_jax.commands.tune import recorded_controller
 
     try:
-        return controller_config(args, recorded_controller(d))
+        tuned = recorded_controller(d)
+        return controller_config(args, tuned), tuned.rate_hz
     except ValueError as exc:
         raise ValueError(f"gains JSON: {exc}") from None
 
@@ -56,16 +61,15 @@ def run(args) -> int:
 
     params, params_bytes = load_params_and_bytes(args.params)
     gains, gains_doc, gains_bytes = load_gains_and_bytes(args.gains)
-    config = _config(gains_doc, args)
+    config, tuned_rate_hz = _config(gains_doc, args)
     limits = gfm.Limits()
     if args.max_velocity is not None:
-        limits = gfm.Limits(max_velocity=tuple(args.max_velocity),
-                            singularity_margin=limits.singularity_margin)
+        limits = dataclasses.replace(limits, max_velocity=tuple(args.max_velocity))
     if args.singularity_margin is not None:
-        limits = gfm.Limits(max_velocity=limits.max_velocity,
-                            singularity_margin=args.singularity_margin)
+        limits = dataclasses.replace(limits, singularity_margin=args.singularity_margin)
     provenance = gfm.make_provenance(params_bytes, gains_bytes)
-    gf = gfm.make_gain_file(params, gains, config, limits, provenance)  # validates
+    gf = gfm.make_gain_file(params, gains, config, limits, provenance,  # validates
+                            tuned_rate_hz=tuned_rate_hz, robot_name=args.robot_name)
     # render everything first: nothing is written unless all of it can be
     header = gfm.render_c_header(gf) if args.header else None
     ros = gfm.render_ros2_yaml(gf) if args.ros2_yaml else None

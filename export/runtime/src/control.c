@@ -17,14 +17,7 @@ static int finite2(const double v[2]) { return isfinite(v[0]) && isfinite(v[1]);
 
 const char *fb_fault_name(fb_fault f)
 {
-    switch (f) {
-    case FB_FAULT_NONE: return "none";
-    case FB_FAULT_NONFINITE: return "nonfinite";
-    case FB_FAULT_ENCODER_LOST: return "encoder_lost";
-    case FB_FAULT_OVERSPEED: return "overspeed";
-    case FB_FAULT_SINGULARITY: return "singularity";
-    }
-    return "unknown";
+    return (f >= 0 && f < FB_FAULT_COUNT_) ? FB_FAULT_NAMES[f] : "unknown";
 }
 
 void fb_quantize(const fb_model *m, const double theta[2], double theta_m[2])

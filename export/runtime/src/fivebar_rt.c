@@ -5,7 +5,8 @@
  *   fivebar-rt step --gains F   < ticks.csv  > outputs.csv
  *   fivebar-rt model --gains F  < motions.csv > terms.csv
  *   fivebar-rt reference --gains F [--duration S] [circle options] > reference.csv
- *   fivebar-rt check (--gains F | --plant F)
+ *   fivebar-rt check (--gains F [--robot R] | --plant F | --robot R)
+ *   fivebar-rt stability < gains.csv > stable.csv
  *
  * Run `fivebar-rt help` for the options. Exit status: 0 ok, 1 the loop entered its safe state,
  * 2 bad usage or input (a refused gain file prints its FB_ERR_ code), 3 hardware unavailable;
@@ -38,7 +39,10 @@ static const char *USAGE =
     "  step       one controller tick per row (state + raw angles + references) -> new state\n"
     "  model      kinematics and dynamics terms per row (parity checks)\n"
     "  reference  the circle reference the run command tracks, as CSV\n"
-    "  check      validate a gain file (--gains) or a plant file (--plant); exit status = code\n"
+    "  check      validate a gain file (--gains [--robot ROBOT.toml]), a plant file (--plant)\n"
+    "             or a robot configuration (--robot); exit status = the fb_status code\n"
+    "  stability  CSV kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks on stdin -> stable (0/1)\n"
+    "             per row: the gain file's sampled-data rule\n"
     "run options:\n"
     "  --backend sim|epos2     simulated robot (default) or the EPOS2 stub\n"
     "  --device DEV            EPOS2 port\n"
@@ -48,6 +52,8 @@ static const char *USAGE =
     "                          alpha5_ref (one row per tick)\n"
     "  --circle-center X,Y --circle-diameter D --circle-period P --circle-ramp R\n"
     "  --circle-start A        circle shape (default: (0.0775, 0.35) m, 0.1 m, 4 s, 1 s, -pi/2)\n"
+    "  --robot FILE            the robot configuration (fivebar-robot/1) the gain file must\n"
+    "                          match (name and model hash); required with --backend epos2\n"
     "  --plant FILE            plant file (schema fivebar-plant/1) of the simulated robot\n"
     "                          (default: the gain file's model)\n"
     "  --integrator rk4|euler  --substeps N   plant integration (default rk4, 1)\n"
@@ -62,7 +68,7 @@ static const char *USAGE =
 
 typedef struct {
     const char *command;
-    const char *gains, *plant, *backend, *device, *reference, *log, *truth, *stats;
+    const char *gains, *plant, *robot, *backend, *device, *reference, *log, *truth, *stats;
     const char *integrator;
     double duration;
     int have_duration;
@@ -134,6 +140,8 @@ static int parse_options(int argc, char **argv, options *o)
             NEED_VALUE; o->gains = v;
         } else if (strcmp(a, "--plant") == 0) {
             NEED_VALUE; o->plant = v;
+        } else if (strcmp(a, "--robot") == 0) {
+            NEED_VALUE; o->robot = v;
         } else if (strcmp(a, "--backend") == 0) {
             NEED_VALUE; o->backend = v;
         } else if (strcmp(a, "--device") == 0) {
@@ -204,12 +212,30 @@ static int parse_options(int argc, char **argv, options *o)
     return 0;
 }
 
-static int load_gains(const char *path, fb_gain_file *gf)
+/* The gain file, held to the robot configuration when one is given. */
+static fb_status load_checked(const options *o, fb_gain_file *gf, fb_error *err)
+{
+    fb_status st = fb_load_gain_file(o->gains, gf, err);
+    if (st == FB_OK && o->robot) {
+        fb_robot_file rf;
+        st = fb_load_robot_file(o->robot, &rf, err);
+        if (st != FB_OK) {
+            char inner[160];
+            snprintf(inner, sizeof inner, "%.150s", err->message);
+            snprintf(err->message, sizeof err->message, "robot file %.60s: %s", o->robot, inner);
+            return st;
+        }
+        st = fb_check_robot(gf, &rf, err);
+    }
+    return st;
+}
+
+static int load_gains(const options *o, fb_gain_file *gf)
 {
     fb_error err;
-    if (!path) return usage_error("--gains FILE is required");
-    if (fb_load_gain_file(path, gf, &err) != FB_OK)
-        return usage_error("%s: %s [%s]", path, err.message, fb_status_name(err.code));
+    if (!o->gains) return usage_error("--gains FILE is required");
+    if (load_checked(o, gf, &err) != FB_OK)
+        return usage_error("%s: %s [%s]", o->gains, err.message, fb_status_name(err.code));
     return 0;
 }
 
@@ -284,7 +310,7 @@ static int cmd_eval(const options *o)
     size_t cap = 0;
     long lineno = 0;
     double x[12], y[4];
-    int rc = load_gains(o->gains, &gf), r;
+    int rc = load_gains(o, &gf), r;
     if (rc) return rc;
     if ((rc = read_header(stdin, IN, &line, &cap, &lineno))) goto done;
     printf("tau2,tau5,tau2_sat,tau5_sat\n");
@@ -314,7 +340,7 @@ static int cmd_step(const options *o)
     size_t cap = 0;
     long lineno = 0;
     double x[18], y[12];
-    int rc = load_gains(o->gains, &gf), r;
+    int rc = load_gains(o, &gf), r;
     if (rc) return rc;
     fb_controller_setup(&ctl, &gf);
     if ((rc = read_header(stdin, IN, &line, &cap, &lineno))) goto done;
@@ -356,7 +382,7 @@ static int cmd_model(const options *o)
     size_t cap = 0;
     long lineno = 0;
     double in[14], y[44];
-    int rc = load_gains(o->gains, &gf), r;
+    int rc = load_gains(o, &gf), r;
     if (rc) return rc;
     if ((rc = read_header(stdin, IN, &line, &cap, &lineno))) goto done;
     printf("x,y,theta3,theta4,J00,J01,J10,J11,Ji00,Ji01,Ji10,Ji11,Jp00,Jp01,Jp10,Jp11,type1,"
@@ -388,11 +414,34 @@ done:
     return rc;
 }
 
+/* The sampled-data rule on rows of gains and settings (parity with fivebar_jax.stability). */
+static int cmd_stability(void)
+{
+    static const char *IN = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks";
+    char *line = NULL;
+    size_t cap = 0;
+    long lineno = 0;
+    double x[6];
+    int rc, r;
+    if ((rc = read_header(stdin, IN, &line, &cap, &lineno))) goto done;
+    printf("stable\n");
+    while ((r = read_row(stdin, x, 6, &line, &cap, &lineno)) == 1) {
+        double dt = 1.0 / x[3];
+        double a = x[4] > 0.0 ? exp(-2.0 * FB_PI * x[4] * dt) : 0.0;
+        printf("%d\n", fb_joint_sampled_data_stable(x[0], x[1], x[2], dt, a, (int)x[5],
+                                                   exp(-FB_SAMPLED_DATA_MIN_DECAY_RATE * dt)));
+    }
+    rc = r < 0 ? EXIT_USAGE : 0;
+done:
+    free(line);
+    return rc;
+}
+
 static int cmd_reference(const options *o)
 {
     fb_gain_file gf;
     long k, n;
-    int rc = load_gains(o->gains, &gf);
+    int rc = load_gains(o, &gf);
     if (rc) return rc;
     n = lround(o->duration * gf.controller.rate_hz);
     printf("t,theta2_ref,theta5_ref,omega2_ref,omega5_ref,alpha2_ref,alpha5_ref\n");
@@ -411,12 +460,15 @@ static int cmd_check(const options *o)
     fb_status st;
     if (o->gains) {
         fb_gain_file gf;
-        st = fb_load_gain_file(o->gains, &gf, &err);
+        st = load_checked(o, &gf, &err);
     } else if (o->plant) {
         fb_plant_file pf;
         st = fb_load_plant_file(o->plant, &pf, &err);
+    } else if (o->robot) {
+        fb_robot_file rf;
+        st = fb_load_robot_file(o->robot, &rf, &err);
     } else {
-        return usage_error("check needs --gains FILE or --plant FILE");
+        return usage_error("check needs --gains FILE [--robot ROBOT], --plant FILE or --robot FILE");
     }
     if (st == FB_OK)
         printf("FB_OK\n");
@@ -662,8 +714,13 @@ static int cmd_run(const options *o)
     long rows = 0, ticks;
     const fb_model *plant_model;
     char stats_path[4096];
-    int rc = load_gains(o->gains, &gf), j;
-    if (rc) return rc;
+    int rc, j;
+    if (strcmp(o->backend, "sim") != 0 && strcmp(o->backend, "epos2") != 0)
+        return usage_error("--backend must be sim or epos2, got '%s'", o->backend);
+    if (strcmp(o->backend, "epos2") == 0 && !o->robot)
+        return usage_error("--backend epos2 needs --robot ROBOT.toml (the robot's name and model "
+                           "hash, which the gain file must match)");
+    if ((rc = load_gains(o, &gf))) return rc;
 
     memset(&ref, 0, sizeof ref);
     ref.model = &gf.model;
@@ -831,5 +888,6 @@ int main(int argc, char **argv)
     if (strcmp(o.command, "model") == 0) return cmd_model(&o);
     if (strcmp(o.command, "reference") == 0) return cmd_reference(&o);
     if (strcmp(o.command, "check") == 0) return cmd_check(&o);
+    if (strcmp(o.command, "stability") == 0) return cmd_stability();
     return usage_error("unknown command '%s' (try: fivebar-rt help)", o.command);
 }

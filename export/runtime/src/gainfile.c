@@ -11,134 +11,34 @@
  * Numbers are TOML decimal integers/floats (no underscores, no hex); inf and nan parse but are
  * refused as non-finite. Every refusal has its own fb_status code and a one-line message.
  * Parsing works in place on the caller's text: no allocation. */
+#define _POSIX_C_SOURCE 200809L
 #include <errno.h>
+#include <complex.h>
+#include <fcntl.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stddef.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
+#include <unistd.h>
 
 #include "fivebar/fivebar.h"
 
-#define GAINS_SCHEMA "fivebar-gains/1"
-#define PLANT_SCHEMA "fivebar-plant/1"
 #define MAX_ARRAY 8
-#define MAX_SECTIONS 8
-
-typedef enum { K_F64, K_I32, K_BOOL, K_STR } value_kind;
-
-typedef struct {
-    const char *section;
-    const char *key;
-    value_kind kind;
-    int count;     /* array length; 0 for a scalar */
-    size_t offset; /* into fb_gain_file / fb_plant_file */
-} key_spec;
-
-#define GF(field) offsetof(fb_gain_file, field)
-#define PF(field) offsetof(fb_plant_file, field)
-
-#define PROVENANCE_KEYS(OFF)                                                                   \
-    {"provenance", "source_params_sha256", K_STR, 0, OFF(provenance.source_params_sha256)},    \
-    {"provenance", "source_gains_sha256", K_STR, 0, OFF(provenance.source_gains_sha256)},      \
-    {"provenance", "created", K_STR, 0, OFF(provenance.created)},                              \
-    {"provenance", "package_version", K_STR, 0, OFF(provenance.package_version)},              \
-    {"provenance", "generator", K_STR, 0, OFF(provenance.generator)}
-
-#define MODEL_KEYS(OFF)                                                                        \
-    {"model", "lengths", K_F64, 5, OFF(model.lengths)},                                        \
-    {"model", "mass", K_F64, 4, OFF(model.mass)},                                              \
-    {"model", "inertia", K_F64, 4, OFF(model.inertia)},                                        \
-    {"model", "com_distance", K_F64, 4, OFF(model.com_distance)},                              \
-    {"model", "com_angle", K_F64, 4, OFF(model.com_angle)},                                    \
-    {"model", "payload_mass", K_F64, 0, OFF(model.payload_mass)},                              \
-    {"model", "gravity", K_F64, 2, OFF(model.gravity)},                                        \
-    {"model", "working_mode", K_I32, 2, OFF(model.working_mode)},                              \
-    {"model", "assembly_mode", K_I32, 0, OFF(model.assembly_mode)},                            \
-    {"actuators", "gear_ratio", K_F64, 2, OFF(model.act.gear_ratio)},                          \
-    {"actuators", "efficiency", K_F64, 2, OFF(model.act.efficiency)},                          \
-    {"actuators", "torque_constant", K_F64, 2, OFF(model.act.torque_constant)},                \
-    {"actuators", "torque_limit", K_F64, 2, OFF(model.act.torque_limit)},                      \
-    {"actuators", "encoder_counts", K_F64, 2, OFF(model.act.encoder_counts)},                  \
-    {"actuators", "armature", K_F64, 2, OFF(model.act.armature)},                              \
-    {"actuators", "viscous", K_F64, 2, OFF(model.act.viscous)},                                \
-    {"actuators", "coulomb", K_F64, 2, OFF(model.act.coulomb)},                                \
-    {"actuators", "stribeck_static", K_F64, 2, OFF(model.act.stribeck_static)},                \
-    {"actuators", "stribeck_velocity", K_F64, 2, OFF(model.act.stribeck_velocity)},            \
-    {"actuators", "coulomb_smoothing", K_F64, 2, OFF(model.act.coulomb_smoothing)}
-
-static const key_spec GAIN_KEYS[] = {
-    PROVENANCE_KEYS(GF),
-    {"controller", "rate_hz", K_F64, 0, GF(controller.rate_hz)},
-    {"controller", "quantize", K_BOOL, 0, GF(controller.quantize)},
-    {"controller", "velocity_cutoff_hz", K_F64, 0, GF(controller.velocity_cutoff_hz)},
-    {"controller", "delay_ticks", K_I32, 0, GF(controller.delay_ticks)},
-    {"controller", "integral_limit", K_F64, 0, GF(controller.integral_limit)},
-    {"controller", "saturate", K_BOOL, 0, GF(controller.saturate)},
-    {"gains", "kp", K_F64, 2, GF(gains.kp)},
-    {"gains", "kv", K_F64, 2, GF(gains.kv)},
-    {"gains", "ki", K_F64, 2, GF(gains.ki)},
-    {"limits", "max_velocity", K_F64, 2, GF(limits.max_velocity)},
-    {"limits", "singularity_margin", K_F64, 0, GF(limits.singularity_margin)},
-    MODEL_KEYS(GF),
-};
-static const char *const GAIN_SECTIONS[] = {"provenance", "controller", "gains", "limits",
-                                            "model", "actuators", "checksum"};
-
-static const key_spec PLANT_KEYS[] = {PROVENANCE_KEYS(PF), MODEL_KEYS(PF)};
-static const char *const PLANT_SECTIONS[] = {"provenance", "model", "actuators", "checksum"};
-
-#define N_GAIN_KEYS (sizeof GAIN_KEYS / sizeof GAIN_KEYS[0])
-#define N_PLANT_KEYS (sizeof PLANT_KEYS / sizeof PLANT_KEYS[0])
-#define MAX_KEYS 64
-
-typedef struct {
-    const char *schema;
-    const key_spec *keys;
-    size_t n_keys;
-    const char *const *sections;
-    size_t n_sections;
-} file_format;
-
-static const file_format GAIN_FORMAT = {GAINS_SCHEMA, GAIN_KEYS, N_GAIN_KEYS, GAIN_SECTIONS,
-                                        sizeof GAIN_SECTIONS / sizeof GAIN_SECTIONS[0]};
-static const file_format PLANT_FORMAT = {PLANT_SCHEMA, PLANT_KEYS, N_PLANT_KEYS, PLANT_SECTIONS,
-                                         sizeof PLANT_SECTIONS / sizeof PLANT_SECTIONS[0]};
-
-/* ------------------------------------------------------------------------------------------ */
-
-static const struct {
-    const char *name;
-    const char *summary;
-} STATUS[FB_ERR_COUNT_] = {
-    {"FB_OK", "ok"},
-    {"FB_ERR_IO", "cannot read the file"},
-    {"FB_ERR_TOO_LARGE", "file too large"},
-    {"FB_ERR_ENCODING", "not printable ASCII"},
-    {"FB_ERR_SYNTAX", "syntax error"},
-    {"FB_ERR_SCHEMA", "wrong or missing schema"},
-    {"FB_ERR_UNKNOWN_SECTION", "unknown section"},
-    {"FB_ERR_UNKNOWN_KEY", "unknown key"},
-    {"FB_ERR_DUPLICATE_KEY", "duplicate key or section"},
-    {"FB_ERR_MISSING_KEY", "missing key"},
-    {"FB_ERR_TYPE", "wrong value type or length"},
-    {"FB_ERR_CHECKSUM", "bad checksum"},
-    {"FB_ERR_NONFINITE", "NaN or inf"},
-    {"FB_ERR_NONPOSITIVE_GAIN", "non-positive gain"},
-    {"FB_ERR_UNSTABLE_GAINS", "gains outside the stability region"},
-    {"FB_ERR_LIMIT_EXCEEDS_ACTUATOR", "limit beyond the actuator's rating"},
-    {"FB_ERR_INVALID_VALUE", "value out of range"},
-};
+#define MAX_SECTIONS 16
+#define MAX_KEYS 128
 
 const char *fb_status_name(fb_status code)
 {
-    return (code >= 0 && code < FB_ERR_COUNT_) ? STATUS[code].name : "FB_ERR_UNKNOWN";
+    return (code >= 0 && code < FB_ERR_COUNT_) ? FB_STATUS_NAMES[code] : "FB_ERR_UNKNOWN";
 }
 
 const char *fb_status_summary(fb_status code)
 {
-    return (code >= 0 && code < FB_ERR_COUNT_) ? STATUS[code].summary : "unknown error";
+    return (code >= 0 && code < FB_ERR_COUNT_) ? FB_STATUS_SUMMARIES[code] : "unknown error";
 }
 
 static fb_status fail(fb_error *err, fb_status code, int line, const char *fmt, ...)
@@ -153,9 +53,9 @@ static fb_status fail(fb_error *err, fb_status code, int line, const char *fmt, 
         err->line = line;
         if (line > 0)
             snprintf(err->message, sizeof err->message, "line %d: %s: %s", line,
-                     STATUS[code].summary, detail);
+                     FB_STATUS_SUMMARIES[code], detail);
         else
-            snprintf(err->message, sizeof err->message, "%s: %s", STATUS[code].summary, detail);
+            snprintf(err->message, sizeof err->message, "%s: %s", FB_STATUS_SUMMARIES[code], detail);
     }
     return code;
 }
@@ -369,24 +269,24 @@ static const char *value_type_name(const value *v)
     return "?";
 }
 
-static const char *expected_name(const key_spec *k)
+static const char *expected_name(const fb_key_spec *k)
 {
     switch (k->kind) {
-    case K_F64: return k->count ? "an array of numbers" : "a number";
-    case K_I32: return k->count ? "an array of integers" : "an integer";
-    case K_BOOL: return "true or false";
-    case K_STR: return "a string";
+    case FB_KIND_F64: return k->count ? "an array of numbers" : "a number";
+    case FB_KIND_I32: return k->count ? "an array of integers" : "an integer";
+    case FB_KIND_BOOL: return "true or false";
+    case FB_KIND_STR: return "a string";
     }
     return "?";
 }
 
 /* Store v into the field of key k; FB_ERR_TYPE if it does not fit. */
-static fb_status store(const key_spec *k, const value *v, char *base, fb_error *err, int line)
+static fb_status store(const fb_key_spec *k, const value *v, char *base, fb_error *err, int line)
 {
     char *field = base + k->offset;
     int i;
     switch (k->kind) {
-    case K_STR:
+    case FB_KIND_STR:
         if (v->type != V_STR) break;
         if (v->str_len >= FB_STR_MAX)
             return fail(err, FB_ERR_TYPE, line, "%s.%s: string longer than %d characters",
@@ -394,19 +294,19 @@ static fb_status store(const key_spec *k, const value *v, char *base, fb_error *
         memcpy(field, v->str, v->str_len);
         field[v->str_len] = '\0';
         return FB_OK;
-    case K_BOOL:
+    case FB_KIND_BOOL:
         if (v->type != V_BOOL) break;
         *(int *)(void *)field = v->boolean;
         return FB_OK;
-    case K_F64:
-    case K_I32: {
+    case FB_KIND_F64:
+    case FB_KIND_I32: {
         int want = k->count ? k->count : 1;
         if (k->count ? v->type != V_ARRAY : v->type != V_NUM) break;
         if (v->count != want)
             return fail(err, FB_ERR_TYPE, line, "%s.%s: expected %d numbers, got %d", k->section,
                         k->key, want, v->count);
         for (i = 0; i < want; ++i) {
-            if (k->kind == K_F64) {
+            if (k->kind == FB_KIND_F64) {
                 ((double *)(void *)field)[i] = v->num[i];
             } else {
                 if (v->cls[i] != NUM_INT)
@@ -433,7 +333,7 @@ static int is_hex64(const char *s, size_t n)
 
 /* ---- the parser ------------------------------------------------------------------------- */
 
-static fb_status parse(const file_format *fmt, const char *text, size_t length, char *base,
+static fb_status parse(const fb_file_format *fmt, const char *text, size_t length, char *base,
                        fb_error *err)
 {
     unsigned char seen_key[MAX_KEYS];
@@ -594,16 +494,27 @@ static fb_status parse(const file_format *fmt, const char *text, size_t length, 
     return FB_OK;
 }
 
-/* ---- semantic validation ---------------------------------------------------------------- */
+/* ---- the meaning: the rules of fivebar_jax/spec/layout.py (FB_*_FORMAT.rules, in order) ---- */
 
-static fb_status check_finite(const file_format *fmt, const char *base, fb_error *err)
+typedef struct {
+    const char *base;        /* the file struct the format's offsets point into */
+    const fb_gain_file *gf;  /* the gain file's rules only */
+    const fb_model *model;   /* the geometry rule */
+} rule_input;
+
+static const double *f64_at(const char *base, const fb_key_spec *k)
+{
+    return (const double *)(const void *)(base + k->offset);
+}
+
+static fb_status rule_finite(const fb_file_format *fmt, const char *base, fb_error *err)
 {
     size_t i;
     int j;
     for (i = 0; i < fmt->n_keys; ++i) {
-        const key_spec *k = &fmt->keys[i];
-        const double *x = (const double *)(const void *)(base + k->offset);
-        if (k->kind != K_F64) continue;
+        const fb_key_spec *k = &fmt->keys[i];
+        const double *x = f64_at(base, k);
+        if (k->kind != FB_KIND_F64) continue;
         for (j = 0; j < (k->count ? k->count : 1); ++j)
             if (!isfinite(x[j]))
                 return fail(err, FB_ERR_NONFINITE, 0, "%s.%s[%d] is %g", k->section, k->key, j,
@@ -612,63 +523,64 @@ static fb_status check_finite(const file_format *fmt, const char *base, fb_error
     return FB_OK;
 }
 
-#define CHECK_ALL(arr, n, cond, what)                                                          \
-    do {                                                                                       \
-        int i_;                                                                                \
-        for (i_ = 0; i_ < (n); ++i_) {                                                         \
-            double x = (arr)[i_];                                                              \
-            if (!(cond))                                                                       \
-                return fail(err, FB_ERR_INVALID_VALUE, 0, "%s[%d] = %g: must be %s", what, i_, \
-                            x, #cond);                                                         \
-        }                                                                                      \
-    } while (0)
-
-fb_status fb_validate_model(const fb_model *m, fb_error *err)
+static int is_name(const char *s)
 {
-    const fb_actuators *a = &m->act;
-    static const int modes[4][2] = {{-1, 1}, {1, -1}, {1, 1}, {-1, -1}};
-    int i, mode_ok = 0;
-    CHECK_ALL(m->lengths, 5, x > 0, "model.lengths");
-    CHECK_ALL(m->mass, 4, x > 0, "model.mass");
-    CHECK_ALL(m->inertia, 4, x >= 0, "model.inertia");
-    CHECK_ALL(m->com_distance, 4, x >= 0, "model.com_distance");
-    CHECK_ALL(&m->payload_mass, 1, x >= 0, "model.payload_mass");
-    CHECK_ALL(a->gear_ratio, 2, x > 0, "actuators.gear_ratio");
-    CHECK_ALL(a->efficiency, 2, x > 0 && x <= 1, "actuators.efficiency");
-    CHECK_ALL(a->torque_constant, 2, x > 0, "actuators.torque_constant");
-    CHECK_ALL(a->torque_limit, 2, x > 0, "actuators.torque_limit");
-    CHECK_ALL(a->encoder_counts, 2, x > 0, "actuators.encoder_counts");
-    CHECK_ALL(a->armature, 2, x >= 0, "actuators.armature");
-    CHECK_ALL(a->viscous, 2, x >= 0, "actuators.viscous");
-    CHECK_ALL(a->coulomb, 2, x >= 0, "actuators.coulomb");
-    CHECK_ALL(a->stribeck_static, 2, x >= 0, "actuators.stribeck_static");
-    CHECK_ALL(a->stribeck_velocity, 2, x > 0, "actuators.stribeck_velocity");
-    CHECK_ALL(a->coulomb_smoothing, 2, x > 0, "actuators.coulomb_smoothing");
+    size_t i, n = strlen(s);
+    if (n == 0) return 0;
+    for (i = 0; i < n; ++i)
+        if (!(is_name_char(s[i]) || s[i] == '.' || s[i] == '-')) return 0;
+    return 1;
+}
+
+static fb_status rule_ranges(const fb_file_format *fmt, const char *base, fb_error *err)
+{
+    size_t i;
+    int j, a;
+    for (i = 0; i < fmt->n_keys; ++i) {
+        const fb_key_spec *k = &fmt->keys[i];
+        if (k->kind == FB_KIND_STR) {
+            const char *s = base + k->offset;
+            if (k->form == FB_FORM_NAME && !is_name(s))
+                return fail(err, FB_ERR_INVALID_VALUE, 0,
+                            "%s.%s = \"%.40s\": must be 1 to %d of A-Z a-z 0-9 _ . -", k->section,
+                            k->key, s, FB_STR_MAX - 1);
+            if (k->form == FB_FORM_HEX64 && !is_hex64(s, strlen(s)))
+                return fail(err, FB_ERR_INVALID_VALUE, 0,
+                            "%s.%s: must be 64 lowercase hex digits", k->section, k->key);
+            continue;
+        }
+        if (!k->has_range) continue;
+        for (j = 0; j < (k->count ? k->count : 1); ++j) {
+            double x = k->kind == FB_KIND_F64 ? f64_at(base, k)[j]
+                                              : (double)((const int *)(const void *)(base + k->offset))[j];
+            int inside = 0;
+            if (k->n_allowed) {
+                for (a = 0; a < k->n_allowed; ++a) inside |= x == k->allowed[a];
+                if (!inside)
+                    return fail(err, FB_ERR_INVALID_VALUE, 0, "%s.%s[%d] = %.17g: must be one of "
+                                "%g%s%g", k->section, k->key, j, x, k->allowed[0],
+                                k->n_allowed > 1 ? ", " : "", k->allowed[k->n_allowed > 1]);
+            } else if (!(x >= k->lo && x <= k->hi)) {
+                return fail(err, FB_ERR_INVALID_VALUE, 0, "%s.%s[%d] = %.17g: outside [%g, %g] %s",
+                            k->section, k->key, j, x, k->lo, k->hi, k->unit);
+            }
+        }
+    }
+    return FB_OK;
+}
+
+static fb_status rule_geometry(const fb_model *m, fb_error *err)
+{
     if (m->lengths[0] > m->lengths[1] + m->lengths[2] + m->lengths[3] + m->lengths[4])
         return fail(err, FB_ERR_INVALID_VALUE, 0,
                     "model.lengths: base L1 = %g longer than the other links together",
                     m->lengths[0]);
-    for (i = 0; i < 4; ++i)
-        if (m->working_mode[0] == modes[i][0] && m->working_mode[1] == modes[i][1]) mode_ok = 1;
-    if (!mode_ok)
-        return fail(err, FB_ERR_INVALID_VALUE, 0,
-                    "model.working_mode = [%d, %d]: each must be -1 or 1", m->working_mode[0],
-                    m->working_mode[1]);
-    if (m->assembly_mode != 1 && m->assembly_mode != -1)
-        return fail(err, FB_ERR_INVALID_VALUE, 0, "model.assembly_mode = %d: must be -1 or 1",
-                    m->assembly_mode);
     return FB_OK;
 }
 
-fb_status fb_validate_gain_file(const fb_gain_file *gf, fb_error *err)
+static fb_status rule_gain_signs(const fb_gains *g, fb_error *err)
 {
-    const fb_gains *g = &gf->gains;
-    const fb_config *cfg = &gf->controller;
-    fb_status st;
     int j;
-
-    st = check_finite(&GAIN_FORMAT, (const char *)gf, err);
-    if (st != FB_OK) return st;
     for (j = 0; j < 2; ++j) {
         if (!(g->kp[j] > 0))
             return fail(err, FB_ERR_NONPOSITIVE_GAIN, 0, "gains.kp[%d] = %g must be > 0", j,
@@ -680,11 +592,23 @@ fb_status fb_validate_gain_file(const fb_gain_file *gf, fb_error *err)
             return fail(err, FB_ERR_NONPOSITIVE_GAIN, 0, "gains.ki[%d] = %g must be >= 0", j,
                         g->ki[j]);
     }
+    return FB_OK;
+}
+
+static fb_status rule_continuous_stability(const fb_gains *g, fb_error *err)
+{
+    int j;
     for (j = 0; j < 2; ++j)
         if (!(g->kv[j] * g->kp[j] > g->ki[j]))
             return fail(err, FB_ERR_UNSTABLE_GAINS, 0,
                         "joint %d: kv*kp = %g <= ki = %g (s^3 + kv s^2 + kp s + ki is not "
                         "Hurwitz)", j == 0 ? 2 : 5, g->kv[j] * g->kp[j], g->ki[j]);
+    return FB_OK;
+}
+
+static fb_status rule_rating(const fb_gain_file *gf, fb_error *err)
+{
+    int j;
     for (j = 0; j < 2; ++j) {
         if (gf->model.act.torque_limit[j] > FB_RATED_TORQUE_NM * (1.0 + FB_RATING_TOLERANCE))
             return fail(err, FB_ERR_LIMIT_EXCEEDS_ACTUATOR, 0,
@@ -695,67 +619,309 @@ fb_status fb_validate_gain_file(const fb_gain_file *gf, fb_error *err)
                         "limits.max_velocity[%d] = %g rad/s > rated %g rad/s", j,
                         gf->limits.max_velocity[j], FB_RATED_VELOCITY_RAD_S);
     }
-    if (!(cfg->rate_hz > 0 && cfg->rate_hz <= 20000))
-        return fail(err, FB_ERR_INVALID_VALUE, 0, "controller.rate_hz = %g: must be in (0, 20000]",
-                    cfg->rate_hz);
-    if (!(cfg->velocity_cutoff_hz >= 0))
-        return fail(err, FB_ERR_INVALID_VALUE, 0,
-                    "controller.velocity_cutoff_hz = %g: must be >= 0 (0: no filter)",
-                    cfg->velocity_cutoff_hz);
-    if (cfg->delay_ticks != 0 && cfg->delay_ticks != 1)
-        return fail(err, FB_ERR_INVALID_VALUE, 0, "controller.delay_ticks = %d: must be 0 or 1",
-                    cfg->delay_ticks);
-    if (!(cfg->integral_limit > 0))
-        return fail(err, FB_ERR_INVALID_VALUE, 0, "controller.integral_limit = %g: must be > 0",
-                    cfg->integral_limit);
-    CHECK_ALL(gf->limits.max_velocity, 2, x > 0, "limits.max_velocity");
-    CHECK_ALL(&gf->limits.singularity_margin, 1, x > 0 && x < 1, "limits.singularity_margin");
-    st = fb_validate_model(&gf->model, err);
-    if (st != FB_OK) return st;
+    return FB_OK;
+}
+
+/* ---- the sampled-data rule -------------------------------------------------------------- */
+
+#define POLY_MAX 8 /* coefficients, lowest power first */
+
+static void poly_mul(const double *a, int na, const double *b, int nb, double *out, int *nout)
+{
+    double r[POLY_MAX * 2];
+    int i, j;
+    for (i = 0; i < na + nb - 1; ++i) r[i] = 0.0;
+    for (i = 0; i < na; ++i)
+        for (j = 0; j < nb; ++j) r[i + j] += a[i] * b[j];
+    *nout = na + nb - 1;
+    for (i = 0; i < *nout; ++i) out[i] = r[i];
+}
+
+static void poly_add(double *acc, int *nacc, const double *b, int nb, double scale)
+{
+    int i;
+    for (i = *nacc; i < nb; ++i) acc[i] = 0.0;
+    if (nb > *nacc) *nacc = nb;
+    for (i = 0; i < nb; ++i) acc[i] += scale * b[i];
+}
+
+/* Largest |root| of the polynomial c (highest power first, n_coeffs <= POLY_MAX * 2) by the
+ * Aberth-Ehrlich iteration. Not the Schur-Cohn recursion: its reflection coefficients lose
+ * the digits that decide roots within 1e-5 of the unit circle, where a high control rate puts
+ * the slow poles; the roots themselves are determined to ~1e-10 there. */
+static double max_root_modulus(const double *c_in, int n_coeffs)
+{
+    double c[POLY_MAX * 2];
+    double complex z[POLY_MAX * 2];
+    double bound = 0.0, rho = 0.0;
+    int n = n_coeffs - 1, i, k, iter;
+    while (n > 0 && c_in[0] == 0.0) { /* a vanishing leading coefficient: lower degree */
+        c_in++;
+        n--;
+    }
+    for (i = 0; i <= n; ++i) c[i] = c_in[i] / c_in[0];
+    while (n > 0 && c[n] == 0.0) n--; /* roots at 0 */
+    if (n == 0) return 0.0;
+    for (i = 1; i <= n; ++i) /* Cauchy: every root within 1 + max |c_i| */
+        if (fabs(c[i]) > bound) bound = fabs(c[i]);
+    for (k = 0; k < n; ++k)
+        z[k] = (1.0 + bound) * cexp(I * (2.0 * FB_PI * k / n + 0.4));
+    for (iter = 0; iter < 1000; ++iter) {
+        double worst = 0.0;
+        for (k = 0; k < n; ++k) {
+            double complex p = c[0], dp = 0.0, sum = 0.0, ratio, step;
+            for (i = 1; i <= n; ++i) {
+                dp = dp * z[k] + p;
+                p = p * z[k] + c[i];
+            }
+            if (p == 0.0) continue;
+            for (i = 0; i < n; ++i)
+                if (i != k) sum += 1.0 / (z[k] - z[i]);
+            ratio = p / dp;
+            step = ratio / (1.0 - ratio * sum);
+            if (!isfinite(creal(step)) || !isfinite(cimag(step))) return INFINITY;
+            z[k] -= step;
+            if (cabs(step) > worst * (1.0 + cabs(z[k]))) worst = cabs(step) / (1.0 + cabs(z[k]));
+        }
+        if (worst < 1e-17) break;
+    }
+    for (k = 0; k < n; ++k)
+        if (cabs(z[k]) > rho) rho = cabs(z[k]);
+    return rho;
+}
+
+int fb_joint_sampled_data_stable(double kp, double kv, double ki, double dt, double filter_a,
+                                 int delay_ticks, double radius)
+{
+    /* stability.characteristic_polynomial: 2 z^d (z-1)^3 (z-a) + dt (z+1) [kp dt (z-a)(z-1) +
+     * kv (1-a)(z-1)^2 + ki dt^2 z (z-a)]; with ki = 0 both terms share (z-1), divided out:
+     * 2 z^d (z-1)^2 (z-a) + dt (z+1) [kp dt (z-a) + kv (1-a)(z-1)] */
+    const double a = filter_a, zm1[2] = {-1.0, 1.0}, zma[2] = {-a, 1.0}, zp1[2] = {1.0, 1.0};
+    const double z[2] = {0.0, 1.0};
+    double lhs[POLY_MAX * 2] = {2.0}, fb[POLY_MAX * 2], t[POLY_MAX * 2], hi_first[POLY_MAX * 2];
+    int nl = 1, nf = 0, nt, i, powers = ki == 0.0 ? 2 : 3;
+    for (i = 0; i < delay_ticks; ++i) poly_mul(lhs, nl, z, 2, lhs, &nl);
+    for (i = 0; i < powers; ++i) poly_mul(lhs, nl, zm1, 2, lhs, &nl);
+    poly_mul(lhs, nl, zma, 2, lhs, &nl);
+    if (ki == 0.0) {
+        double k1[2] = {kp * dt * -a, kp * dt}, k2[2] = {kv * (1.0 - a) * -1.0, kv * (1.0 - a)};
+        nf = 0;
+        poly_add(fb, &nf, k1, 2, 1.0);
+        poly_add(fb, &nf, k2, 2, 1.0);
+    } else {
+        poly_mul(zma, 2, zm1, 2, t, &nt);
+        nf = 0;
+        poly_add(fb, &nf, t, nt, kp * dt);
+        poly_mul(zm1, 2, zm1, 2, t, &nt);
+        poly_add(fb, &nf, t, nt, kv * (1.0 - a));
+        poly_mul(z, 2, zma, 2, t, &nt);
+        poly_add(fb, &nf, t, nt, ki * dt * dt);
+    }
+    poly_mul(zp1, 2, fb, nf, t, &nt);
+    poly_add(lhs, &nl, t, nt, dt);
+    for (i = 0; i < nl; ++i) hi_first[i] = lhs[nl - 1 - i];
+    /* stability.joints_stable: spectral radius <= exp(-min_decay_rate dt) */
+    return max_root_modulus(hi_first, nl) <= radius;
+}
+
+static fb_status rule_sampled_data_stability(const fb_gain_file *gf, fb_error *err)
+{
+    const fb_config *c = &gf->controller;
+    double dt = 1.0 / c->rate_hz;
+    /* ControllerConfig.filter_coefficient and stability.max_spectral_radius */
+    double a = c->velocity_cutoff_hz > 0.0 ? exp(-2.0 * FB_PI * c->velocity_cutoff_hz * dt) : 0.0;
+    double radius = exp(-FB_SAMPLED_DATA_MIN_DECAY_RATE * dt);
+    int j;
+    for (j = 0; j < 2; ++j)
+        if (!fb_joint_sampled_data_stable(gf->gains.kp[j], gf->gains.kv[j], gf->gains.ki[j], dt,
+                                          a, c->delay_ticks, radius))
+            return fail(err, FB_ERR_SAMPLED_DATA_UNSTABLE, 0,
+                        "joint %d: kp %g, kv %g, ki %g unstable at %g Hz (delay %d, cut-off %g "
+                        "Hz): a discrete pole beyond %.9f", j == 0 ? 2 : 5, gf->gains.kp[j],
+                        gf->gains.kv[j], gf->gains.ki[j], c->rate_hz, c->delay_ticks,
+                        c->velocity_cutoff_hz, radius);
+    return FB_OK;
+}
+
+/* ---- identity --------------------------------------------------------------------------- */
+
+void fb_model_sha256(const fb_model *m, char hex[65])
+{
+    static fb_plant_file pf; /* the offsets of the table point into a plant file */
+    unsigned char buf[MAX_KEYS * MAX_ARRAY * 8];
+    size_t i, n = 0;
+    int j, b;
+    memset(&pf, 0, sizeof pf);
+    pf.model = *m;
+    for (i = 0; i < FB_PLANT_FORMAT.n_keys; ++i) {
+        const fb_key_spec *k = &FB_PLANT_FORMAT.keys[i];
+        const char *field = (const char *)&pf + k->offset;
+        if (strcmp(k->section, "model") != 0 && strcmp(k->section, "actuators") != 0) continue;
+        for (j = 0; j < (k->count ? k->count : 1); ++j) {
+            if (k->kind == FB_KIND_F64) {
+                uint64_t u;
+                memcpy(&u, (const double *)(const void *)field + j, sizeof u);
+                for (b = 0; b < 8; ++b) buf[n++] = (unsigned char)(u >> (8 * b));
+            } else {
+                uint32_t u = (uint32_t)((const int *)(const void *)field)[j];
+                for (b = 0; b < 4; ++b) buf[n++] = (unsigned char)(u >> (8 * b));
+            }
+        }
+    }
+    fb_sha256_hex(buf, n, hex);
+}
+
+static fb_status rule_model_hash(const fb_gain_file *gf, fb_error *err)
+{
+    char hex[65];
+    fb_model_sha256(&gf->model, hex);
+    if (strcmp(hex, gf->robot.model_sha256) != 0)
+        return fail(err, FB_ERR_MODEL_HASH, 0,
+                    "robot.model_sha256 = %.12s..., the model's values hash to %.12s...",
+                    gf->robot.model_sha256, hex);
+    return FB_OK;
+}
+
+static fb_status run_rules(const fb_file_format *fmt, const rule_input *in, fb_error *err)
+{
+    size_t r;
+    for (r = 0; r < fmt->n_rules; ++r) {
+        fb_status st = FB_OK;
+        const fb_rule rule = fmt->rules[r];
+        if (!in->gf && rule != FB_RULE_FINITE && rule != FB_RULE_RANGES
+            && rule != FB_RULE_GEOMETRY)
+            return fail(err, FB_RULE_CODES[rule], 0, "rule %s needs a gain file",
+                        FB_RULE_NAMES[rule]);
+        switch (rule) {
+        case FB_RULE_FINITE: st = rule_finite(fmt, in->base, err); break;
+        case FB_RULE_GAIN_SIGNS: st = rule_gain_signs(&in->gf->gains, err); break;
+        case FB_RULE_CONTINUOUS_STABILITY: st = rule_continuous_stability(&in->gf->gains, err); break;
+        case FB_RULE_RATING: st = rule_rating(in->gf, err); break;
+        case FB_RULE_RANGES: st = rule_ranges(fmt, in->base, err); break;
+        case FB_RULE_GEOMETRY: st = rule_geometry(in->model, err); break;
+        case FB_RULE_SATURATION_ON:
+            if (!in->gf->controller.saturate)
+                st = fail(err, FB_ERR_SATURATION_OFF, 0,
+                          "controller.saturate = false: torques would exceed torque_limit");
+            break;
+        case FB_RULE_RATE_MATCHES_TUNING:
+            if (in->gf->controller.rate_hz != in->gf->controller.tuned_rate_hz)
+                st = fail(err, FB_ERR_RATE_MISMATCH, 0,
+                          "controller.rate_hz = %g Hz but the gains were tuned for %g Hz",
+                          in->gf->controller.rate_hz, in->gf->controller.tuned_rate_hz);
+            break;
+        case FB_RULE_SAMPLED_DATA_STABILITY: st = rule_sampled_data_stability(in->gf, err); break;
+        case FB_RULE_MODEL_HASH: st = rule_model_hash(in->gf, err); break;
+        case FB_RULE_COUNT_: break;
+        }
+        if (st != FB_OK) return st;
+    }
     ok(err);
     return FB_OK;
 }
 
-fb_status fb_parse_gain_file(const char *text, size_t length, fb_gain_file *out, fb_error *err)
+fb_status fb_validate_gain_file(const fb_gain_file *gf, fb_error *err)
+{
+    rule_input in;
+    in.base = (const char *)gf;
+    in.gf = gf;
+    in.model = &gf->model;
+    return run_rules(&FB_GAIN_FORMAT, &in, err);
+}
+
+fb_status fb_validate_model(const fb_model *m, fb_error *err)
+{
+    static fb_plant_file pf;
+    rule_input in;
+    memset(&pf, 0, sizeof pf);
+    pf.model = *m;
+    in.base = (const char *)&pf;
+    in.gf = NULL;
+    in.model = &pf.model;
+    return run_rules(&FB_PLANT_FORMAT, &in, err);
+}
+
+static fb_status parse_and_check(const fb_file_format *fmt, const char *text, size_t length,
+                                 char *out, size_t out_size, const fb_gain_file *gf,
+                                 const fb_model *model, fb_error *err)
 {
     fb_status st;
-    memset(out, 0, sizeof *out);
+    rule_input in;
+    memset(out, 0, out_size);
     if (length > FB_GAIN_FILE_MAX_BYTES)
         return fail(err, FB_ERR_TOO_LARGE, 0, "%lu bytes > %d", (unsigned long)length,
                     FB_GAIN_FILE_MAX_BYTES);
-    st = parse(&GAIN_FORMAT, text, length, (char *)out, err);
+    st = parse(fmt, text, length, out, err);
     if (st != FB_OK) return st;
-    return fb_validate_gain_file(out, err);
+    in.base = out;
+    in.gf = gf;
+    in.model = model;
+    return run_rules(fmt, &in, err);
+}
+
+fb_status fb_parse_gain_file(const char *text, size_t length, fb_gain_file *out, fb_error *err)
+{
+    return parse_and_check(&FB_GAIN_FORMAT, text, length, (char *)out, sizeof *out, out,
+                           &out->model, err);
 }
 
 fb_status fb_parse_plant_file(const char *text, size_t length, fb_plant_file *out, fb_error *err)
 {
-    fb_status st;
-    memset(out, 0, sizeof *out);
-    if (length > FB_GAIN_FILE_MAX_BYTES)
-        return fail(err, FB_ERR_TOO_LARGE, 0, "%lu bytes > %d", (unsigned long)length,
-                    FB_GAIN_FILE_MAX_BYTES);
-    st = parse(&PLANT_FORMAT, text, length, (char *)out, err);
-    if (st != FB_OK) return st;
-    st = check_finite(&PLANT_FORMAT, (const char *)out, err);
-    if (st != FB_OK) return st;
-    st = fb_validate_model(&out->model, err);
-    if (st == FB_OK) ok(err);
-    return st;
+    return parse_and_check(&FB_PLANT_FORMAT, text, length, (char *)out, sizeof *out, NULL,
+                           &out->model, err);
 }
 
-/* Read at most FB_GAIN_FILE_MAX_BYTES + 1 bytes of path into buf. */
+fb_status fb_parse_robot_file(const char *text, size_t length, fb_robot_file *out, fb_error *err)
+{
+    return parse_and_check(&FB_ROBOT_FORMAT, text, length, (char *)out, sizeof *out, NULL, NULL,
+                           err);
+}
+
+fb_status fb_check_robot(const fb_gain_file *gf, const fb_robot_file *robot, fb_error *err)
+{
+    if (strcmp(gf->robot.name, robot->robot.name) != 0)
+        return fail(err, FB_ERR_WRONG_ROBOT, 0, "the gain file is for robot '%s', this is '%s'",
+                    gf->robot.name, robot->robot.name);
+    if (strcmp(gf->robot.model_sha256, robot->robot.model_sha256) != 0)
+        return fail(err, FB_ERR_WRONG_ROBOT, 0,
+                    "the gain file's model %.12s... is not robot '%s''s model %.12s...",
+                    gf->robot.model_sha256, robot->robot.name, robot->robot.model_sha256);
+    ok(err);
+    return FB_OK;
+}
+
+/* Read at most FB_GAIN_FILE_MAX_BYTES + 1 bytes of path into buf. Opened without blocking and
+ * refused unless a regular file: a FIFO would block the start-up forever, a directory fails
+ * late. */
 static fb_status read_file(const char *path, char *buf, size_t *length, fb_error *err)
 {
-    FILE *f = fopen(path, "rb");
-    size_t n;
-    if (!f) return fail(err, FB_ERR_IO, 0, "%s: %s", path, strerror(errno));
-    n = fread(buf, 1, FB_GAIN_FILE_MAX_BYTES + 1, f);
-    if (ferror(f)) {
-        fclose(f);
-        return fail(err, FB_ERR_IO, 0, "%s: read error", path);
+    struct stat sb;
+    size_t n = 0;
+    int fd = open(path, O_RDONLY | O_NONBLOCK);
+    if (fd < 0) return fail(err, FB_ERR_IO, 0, "%s: %s", path, strerror(errno));
+    if (fstat(fd, &sb) != 0) {
+        int e = errno;
+        close(fd);
+        return fail(err, FB_ERR_IO, 0, "%s: %s", path, strerror(e));
     }
-    fclose(f);
+    if (!S_ISREG(sb.st_mode)) {
+        close(fd);
+        return fail(err, FB_ERR_NOT_REGULAR_FILE, 0, "%s: %s", path,
+                    S_ISDIR(sb.st_mode) ? "a directory" : S_ISFIFO(sb.st_mode) ? "a FIFO"
+                                                                               : "not a regular file");
+    }
+    while (n < FB_GAIN_FILE_MAX_BYTES + 1) {
+        ssize_t got = read(fd, buf + n, FB_GAIN_FILE_MAX_BYTES + 1 - n);
+        if (got < 0 && errno == EINTR) continue;
+        if (got < 0) {
+            int e = errno;
+            close(fd);
+            return fail(err, FB_ERR_IO, 0, "%s: read error (%s)", path, strerror(e));
+        }
+        if (got == 0) break;
+        n += (size_t)got;
+    }
+    close(fd);
     if (n > FB_GAIN_FILE_MAX_BYTES)
         return fail(err, FB_ERR_TOO_LARGE, 0, "%s: larger than %d bytes", path,
                     FB_GAIN_FILE_MAX_BYTES);
@@ -764,20 +930,28 @@ static fb_status read_file(const char *path, char *buf, size_t *length, fb_error
 }
 
 /* The loaders read into a static buffer (not reentrant; they run before the control loop). */
+static char file_buffer[FB_GAIN_FILE_MAX_BYTES + 1];
+
 fb_status fb_load_gain_file(const char *path, fb_gain_file *out, fb_error *err)
 {
-    static char buf[FB_GAIN_FILE_MAX_BYTES + 1];
     size_t n = 0;
-    fb_status st = read_file(path, buf, &n, err);
+    fb_status st = read_file(path, file_buffer, &n, err);
     if (st != FB_OK) return st;
-    return fb_parse_gain_file(buf, n, out, err);
+    return fb_parse_gain_file(file_buffer, n, out, err);
 }
 
 fb_status fb_load_plant_file(const char *path, fb_plant_file *out, fb_error *err)
 {
-    static char buf[FB_GAIN_FILE_MAX_BYTES + 1];
     size_t n = 0;
-    fb_status st = read_file(path, buf, &n, err);
+    fb_status st = read_file(path, file_buffer, &n, err);
     if (st != FB_OK) return st;
-    return fb_parse_plant_file(buf, n, out, err);
+    return fb_parse_plant_file(file_buffer, n, out, err);
+}
+
+fb_status fb_load_robot_file(const char *path, fb_robot_file *out, fb_error *err)
+{
+    size_t n = 0;
+    fb_status st = read_file(path, file_buffer, &n, err);
+    if (st != FB_OK) return st;
+    return fb_parse_robot_file(file_buffer, n, out, err);
 }

@@ -21,6 +21,7 @@ int main(int argc, char **argv)
     char manifest[4096], line[512];
     fb_gain_file gf;
     fb_plant_file pf;
+    fb_robot_file rf;
     fb_error err;
     fb_status st;
     long n, i, refused = 0, files = 0;
@@ -46,6 +47,8 @@ int main(int argc, char **argv)
         snprintf(path, sizeof path, "%s/%s", argv[2], name);
         if (strncmp(name, "plant_", 6) == 0)
             st = fb_load_plant_file(path, &pf, &err);
+        else if (strncmp(name, "robot_", 6) == 0)
+            st = fb_load_robot_file(path, &rf, &err);
         else
             st = fb_load_gain_file(path, &gf, &err);
         CHECK(strcmp(fb_status_name(st), code) == 0, "%s: got %s (%s), expected %s", name,
@@ -54,7 +57,7 @@ int main(int argc, char **argv)
         files++;
     }
     if (f) fclose(f);
-    CHECK(files >= 20, "corpus has %ld files", files);
+    CHECK(files >= 300, "corpus has %ld files", files);
     printf("corpus: %ld files checked\n", files);
 
     /* truncations and one-byte edits of the valid file */
@@ -82,6 +85,8 @@ int main(int argc, char **argv)
     memset(big, ' ', sizeof big);
     st = fb_parse_gain_file(big, FB_GAIN_FILE_MAX_BYTES + 1, &gf, &err);
     CHECK(st == FB_ERR_TOO_LARGE, "too large: %s", fb_status_name(st));
+    st = fb_load_gain_file(argv[2], &gf, &err); /* the corpus folder */
+    CHECK(st == FB_ERR_NOT_REGULAR_FILE, "a directory: %s", fb_status_name(st));
     st = fb_load_gain_file("/nonexistent/gains.toml", &gf, &err);
     CHECK(st == FB_ERR_IO && strstr(err.message, "/nonexistent/gains.toml"), "io: %s", err.message);
 

@@ -20,124 +20,17 @@ extern "C" {
 
 #define FB_PI 3.141592653589793
 
-/* ---- Actuator rating of the hardware this runtime drives (Maxon RE30 + GP32 66:1). ----
- * The loader refuses a gain file whose limits exceed these. Joint torque: 1.7 N m continuous
- * (DESIGN.md; about 2 A of the EPOS2 24/2 through Kt 25.9 mN m/A, 66:1, 50 %). Joint
- * velocity: the GP32's 6000 rpm maximum input speed through 66:1. Override at build time
- * with -DFB_RATED_TORQUE_NM=... / -DFB_RATED_VELOCITY_RAD_S=... for other hardware. */
-#ifndef FB_RATED_TORQUE_NM
-#define FB_RATED_TORQUE_NM 1.7
-#endif
-#ifndef FB_RATED_VELOCITY_RAD_S
-#define FB_RATED_VELOCITY_RAD_S (6000.0 * 2.0 * FB_PI / 60.0 / 66.0)
-#endif
-/* A limit counts as beyond the rating when it exceeds it by more than this fraction (1 ppm:
- * a float32 round trip of 1.7 is not a request for more torque). */
-#define FB_RATING_TOLERANCE 1e-6
-
-/* ---- Parameters (mirror FiveBarParams / ActuatorParams of fivebar_jax.params) ---- */
-typedef struct {
-    double gear_ratio[2];         /* [-] */
-    double efficiency[2];         /* [-] in (0, 1] */
-    double torque_constant[2];    /* [N m/A at the motor] */
-    double torque_limit[2];       /* [N m at the joint]: the controller saturates here */
-    double encoder_counts[2];     /* [counts per joint revolution] */
-    double armature[2];           /* [kg m^2 reflected to the joint] */
-    double viscous[2];            /* [N m s/rad] */
-    double coulomb[2];            /* [N m] */
-    double stribeck_static[2];    /* [N m] */
-    double stribeck_velocity[2];  /* [rad/s] */
-    double coulomb_smoothing[2];  /* [rad/s] */
-} fb_actuators;
-
-typedef struct {
-    double lengths[5];      /* L1..L5 [m] */
-    double mass[4];         /* [kg] */
-    double inertia[4];      /* Izz about the centre of mass [kg m^2] */
-    double com_distance[4]; /* [m] from the proximal joint */
-    double com_angle[4];    /* [rad] */
-    double payload_mass;    /* [kg] point mass at P */
-    double gravity[2];      /* [m/s^2] */
-    fb_actuators act;
-    int working_mode[2];    /* IK branch signs (leg 2, leg 5), paper (-1, +1) */
-    int assembly_mode;      /* FK branch sign, paper +1 */
-} fb_model;
-
-typedef struct {
-    double kp[2]; /* [1/s^2] */
-    double kv[2]; /* [1/s] */
-    double ki[2]; /* [1/s^3] */
-} fb_gains;
-
-/* Mirror of fivebar_jax.control.ControllerConfig; velocity_cutoff_hz = 0 means no filter. */
-typedef struct {
-    double rate_hz;
-    int quantize;
-    double velocity_cutoff_hz;
-    int delay_ticks;
-    double integral_limit; /* [rad s] */
-    int saturate;
-} fb_config;
-
-/* Safety monitors of the runtime (not part of the JAX controller). */
-typedef struct {
-    double max_velocity[2];    /* [rad/s]: faster raw encoder velocity -> fault */
-    double singularity_margin; /* |sin| measure below which a configuration -> fault */
-} fb_limits;
-
-#define FB_STR_MAX 80
-typedef struct {
-    char source_params_sha256[FB_STR_MAX];
-    char source_gains_sha256[FB_STR_MAX];
-    char created[FB_STR_MAX];
-    char package_version[FB_STR_MAX];
-    char generator[FB_STR_MAX];
-} fb_provenance;
-
-/* Everything one gain file (schema "fivebar-gains/1") holds. */
-typedef struct {
-    fb_provenance provenance;
-    fb_config controller;
-    fb_gains gains;
-    fb_limits limits;
-    fb_model model;
-} fb_gain_file;
-
-/* A plant file (schema "fivebar-plant/1"): the simulated robot's parameters. */
-typedef struct {
-    fb_provenance provenance;
-    fb_model model;
-} fb_plant_file;
-
-/* ---- Loader errors: one code per refusal ---- */
-typedef enum {
-    FB_OK = 0,
-    FB_ERR_IO = 1,               /* cannot open or read the file */
-    FB_ERR_TOO_LARGE = 2,        /* file larger than FB_GAIN_FILE_MAX_BYTES */
-    FB_ERR_ENCODING = 3,         /* a byte that is not printable ASCII, tab or newline */
-    FB_ERR_SYNTAX = 4,           /* a line that is not [section], key = value, or a comment */
-    FB_ERR_SCHEMA = 5,           /* missing schema, wrong schema, or schema not the first key */
-    FB_ERR_UNKNOWN_SECTION = 6,
-    FB_ERR_UNKNOWN_KEY = 7,
-    FB_ERR_DUPLICATE_KEY = 8,    /* a key or section given twice */
-    FB_ERR_MISSING_KEY = 9,
-    FB_ERR_TYPE = 10,            /* wrong value type, array length or string length */
-    FB_ERR_CHECKSUM = 11,        /* checksum absent from the end, malformed, or not matching */
-    FB_ERR_NONFINITE = 12,       /* NaN or inf (also a number that overflows) */
-    FB_ERR_NONPOSITIVE_GAIN = 13,/* kp <= 0, kv <= 0 or ki < 0 */
-    FB_ERR_UNSTABLE_GAINS = 14,  /* outside the Routh-Hurwitz region kv kp > ki */
-    FB_ERR_LIMIT_EXCEEDS_ACTUATOR = 15, /* torque or velocity limit above the rating */
-    FB_ERR_INVALID_VALUE = 16,   /* any other value out of its range */
-    FB_ERR_COUNT_ = 17
-} fb_status;
+/* The gain-file layout (the structs fb_gain_file, fb_model, fb_actuators, fb_gains, fb_config,
+ * fb_limits, fb_provenance, fb_robot_id, fb_plant_file, fb_robot_file), the status codes
+ * fb_status, the faults fb_fault, the rating FB_RATED_* and the key tables the loader is driven
+ * by: generated from fivebar_jax/spec (python -m fivebar_jax.export.codegen). */
+#include "fivebar/generated_schema.h"
 
 typedef struct {
     fb_status code;
     int line;          /* 1-based line of the offending text, 0 if not tied to a line */
     char message[256]; /* one line, no newline */
 } fb_error;
-
-#define FB_GAIN_FILE_MAX_BYTES 65536
 
 const char *fb_status_name(fb_status code);    /* "FB_ERR_UNKNOWN_KEY", ... */
 const char *fb_status_summary(fb_status code); /* "unknown key", ... */
@@ -146,13 +39,31 @@ const char *fb_status_summary(fb_status code); /* "unknown key", ... */
 fb_status fb_parse_gain_file(const char *text, size_t length, fb_gain_file *out, fb_error *err);
 /* Read the file at path (at most FB_GAIN_FILE_MAX_BYTES) and parse it. */
 fb_status fb_load_gain_file(const char *path, fb_gain_file *out, fb_error *err);
-/* The semantic checks alone (finite, gains, stability, limits, ranges), e.g. for a gain set
- * compiled in from the header written by `fivebar export --header`. */
+/* The rules of the file's meaning alone (GAIN_RULES of fivebar_jax/spec/layout.py, in their
+ * order), e.g. for a gain set compiled in from the header written by `fivebar export --header`. */
 fb_status fb_validate_gain_file(const fb_gain_file *gf, fb_error *err);
 
 fb_status fb_parse_plant_file(const char *text, size_t length, fb_plant_file *out, fb_error *err);
 fb_status fb_load_plant_file(const char *path, fb_plant_file *out, fb_error *err);
+/* The plant file's rules (finite, ranges, geometry) on a model. */
 fb_status fb_validate_model(const fb_model *m, fb_error *err);
+
+/* The robot configuration (schema "fivebar-robot/1"): its name and model hash. */
+fb_status fb_parse_robot_file(const char *text, size_t length, fb_robot_file *out, fb_error *err);
+fb_status fb_load_robot_file(const char *path, fb_robot_file *out, fb_error *err);
+/* FB_ERR_WRONG_ROBOT unless the gain file's robot name and model hash are the robot's. */
+fb_status fb_check_robot(const fb_gain_file *gf, const fb_robot_file *robot, fb_error *err);
+/* robot.model_sha256 of a model: SHA-256 of its [model] then [actuators] values in layout
+ * order, doubles as IEEE-754 binary64 little-endian, ints as int32 little-endian
+ * (fivebar_jax.spec.layout.model_identity_values). */
+void fb_model_sha256(const fb_model *m, char hex[65]);
+
+/* The sampled-data rule for one joint (fivebar_jax.stability.joints_stable): every root of the
+ * discrete closed loop's characteristic polynomial (stability.characteristic_polynomial; with
+ * ki = 0 its z = 1 factor divided out) within |z| <= radius, the roots found by Aberth-Ehrlich
+ * iteration. dt [s], filter_a = exp(-2 pi fc dt) or 0, delay_ticks 0 or 1. */
+int fb_joint_sampled_data_stable(double kp, double kv, double ki, double dt, double filter_a,
+                                 int delay_ticks, double radius);
 
 /* ---- SHA-256 (FIPS 180-4), used for the gain file's checksum ---- */
 void fb_sha256(const void *data, size_t length, unsigned char digest[32]);
@@ -205,14 +116,6 @@ typedef struct {
     double tau_sat[2];     /* after saturation */
     double tau_applied[2]; /* what goes to the amplifiers this tick (0 in the safe state) */
 } fb_tick_output;
-
-typedef enum {
-    FB_FAULT_NONE = 0,
-    FB_FAULT_NONFINITE = 1,     /* NaN/inf in a reading, a reference or a torque */
-    FB_FAULT_ENCODER_LOST = 2,  /* the hardware reported no valid encoder reading */
-    FB_FAULT_OVERSPEED = 3,     /* raw encoder velocity beyond limits.max_velocity */
-    FB_FAULT_SINGULARITY = 4    /* unassemblable or within singularity_margin */
-} fb_fault;
 
 const char *fb_fault_name(fb_fault f);
 
