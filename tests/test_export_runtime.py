@@ -392,7 +392,7 @@ def test_safe_state_on_lost_encoder(build, tmp_path):
     assert res["fault_tick"] == 500 and res["ticks_run"] == 501
     log = runner.read_csv(res["log"])
     assert log["tau2"][-1] == 0 and log["tau5"][-1] == 0 and log["tau2"][-2] != 0
-    assert "safe state" in res["stderr"]
+    assert "fault at tick 500: encoder_lost" in res["stderr"]
 
 
 def _c_check(rt, path):
@@ -584,3 +584,203 @@ def test_fuzz_the_loader_for_20_seconds(sanitized_build, tmp_path_factory, recor
     assert runs > 10_000
     record_property("fuzz_executions", runs)
     print(f"\nfuzzed the loader with {engine}: {runs} executions in 20 s, no crash")
+
+
+# ---- the runtime's monitors, each with its fault injected in the simulated robot ------------
+
+def _inject(build, tmp_path, *args, duration=4.0):
+    d, _ = build
+    res = runner.run_simulated(VALID, duration, d, out_dir=tmp_path, fast=True,
+                               extra_args=list(args))
+    log, truth = runner.read_csv(res["log"]), runner.read_csv(res["truth"])
+    return res, log, truth
+
+
+def _tau(log):
+    return np.column_stack([log["tau2"], log["tau5"]])
+
+
+def test_blocked_robot_faults_within_0_2_s(build, tmp_path):
+    """Issue 19: a blocked robot got 2.5 s of full torque. Now: stuck_encoder (saturated torque
+    without measured motion) latches within limits.stuck_encoder_time, then zero torque."""
+    res, log, _ = _inject(build, tmp_path, "--block-at", "1500")
+    assert res["returncode"] == 1 and res["fault"] == "stuck_encoder"
+    assert 1500 < res["fault_tick"] <= 1500 + 200
+    tau = _tau(log)
+    at_limit = np.abs(tau[1500:]) >= 1.7 * (1 - 1e-9)
+    assert at_limit.sum(axis=0).max() <= 0.2 * 1000  # ticks of full torque after the block
+    assert np.all(tau[-1] == 0) and res["stopped_tick"] == res["fault_tick"]
+
+
+def test_frozen_encoder_faults_before_the_robot_runs_away(build, tmp_path):
+    res, log, truth = _inject(build, tmp_path, "--freeze-encoder-at", "1500")
+    assert res["fault"] == "stuck_encoder" and res["fault_tick"] - 1500 <= 200
+    moved = np.abs(np.column_stack([truth["theta2"], truth["theta5"]])[res["fault_tick"]]
+                   - np.column_stack([truth["theta2"], truth["theta5"]])[1500])
+    assert moved.max() < 0.03  # rad the robot moved, unseen, before the torque went to zero
+    assert np.all(_tau(log)[-1] == 0)
+
+
+def test_reference_jump_latches_tracking_error_and_holds(build, tmp_path):
+    """A 0.3 rad jump of the reference mid-run (after the pre-run check) saturated 654 ticks
+    before; now tracking_error latches at the jump and the controlled stop decelerates and holds
+    (hold_time 1 s), then zero torque."""
+    res, log, truth = _inject(build, tmp_path, "--reference-jump-at", "1500:0.3")
+    assert res["fault"] == "tracking_error" and res["fault_tick"] == 1500
+    assert res["stop_mode"] == "hold" and res["stop_tick"] == 1500
+    assert res["stopped_tick"] == 1500 + 1000
+    tau = _tau(log)
+    assert np.abs(tau[1501:2500]).max() > 0  # holding against gravity, not unpowered
+    assert np.all(tau[-1] == 0)
+    w = np.column_stack([truth["omega2"], truth["omega5"]])
+    th = np.column_stack([truth["theta2"], truth["theta5"]])
+    assert np.abs(w[2400:2500]).max() < 2 * np.pi / 132000 / 1e-3  # under a count a tick
+    assert np.abs(th[2499] - th[2000]).max() < 1e-3  # and held there
+    sat = np.abs(tau[1500:2500]) >= 1.7 * (1 - 1e-9)
+    assert sat.sum() < 100
+
+
+def test_heavy_payload_latches_saturation_time(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--payload", "2.0")
+    assert res["fault"] in ("saturation_time", "tracking_error"), res["fault"]
+    sat = np.abs(_tau(log)[:res["fault_tick"] + 1]) >= 1.7 * (1 - 1e-9)
+    assert sat.sum(axis=0).max() <= 0.1 * 1000 + 1
+
+
+def test_one_missed_deadline_does_not_spike_the_velocity_or_torque(build, tmp_path):
+    """The tick after a missed deadline divides the encoder difference by the measured two
+    periods, not the nominal one (which doubled the velocity estimate and sent the torque to
+    the limit)."""
+    res, log, truth = _inject(build, tmp_path, "--miss-deadlines-at", "1500:1")
+    assert res["fault"] == "none" and res["loop"]["late_ticks"] == 1
+    est = np.column_stack([log["omega2"], log["omega5"]])[1501]
+    # the true mean velocity over the two periods the estimate spans
+    th = np.column_stack([truth["theta2"], truth["theta5"]])
+    mean = (th[1501] - th[1500]) / 0.002
+    np.testing.assert_allclose(est, mean, rtol=0.05, atol=2 * np.pi / 132000 / 0.002)
+    tau = np.abs(_tau(log))
+    assert tau[1498:1510].max() <= 1.2 * tau[1000:1490].max()
+
+
+def test_consecutive_overruns_latch_the_overrun_fault(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--miss-deadlines-at", "1500:10")
+    limit = gfm.read_gain_file(VALID).limits.overrun_limit
+    assert res["fault"] == "overrun" and res["fault_tick"] == 1500 + limit
+    assert res["stop_tick"] == res["fault_tick"] and np.all(_tau(log)[-1] == 0)
+
+
+def test_failed_torque_write_latches(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--fail-torque-write-at", "1500")
+    assert res["fault"] == "torque_write" and res["fault_tick"] == 1500
+    assert res["ticks_run"] == 1501 and np.all(_tau(log)[-1] == 0)
+
+
+def test_a_normal_run_trips_no_monitor(build, tmp_path):
+    res, _, _ = _inject(build, tmp_path, duration=10.0)
+    assert res["returncode"] == 0 and res["fault"] == "none" and res["ticks_run"] == 10_000
+
+
+@pytest.mark.parametrize("circle, why", [
+    (["--circle-center", "0.0775,0.45"], "singularity"),  # partly beyond the reach
+    (["--circle-center", "0.0775,0.60"], "not reachable"),
+    (["--circle-diameter", "0.25"], "max_velocity"),
+])
+def test_reference_outside_the_workspace_is_refused_before_moving(build, tmp_path, circle, why):
+    _, rt = build
+    log = tmp_path / "run.csv"
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--duration", "4",
+                           "--log", str(log), *circle], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and why in proc.stderr and "nothing moved" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not log.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary files left either
+
+
+def test_reference_table_with_a_jump_is_refused_before_moving(build, tmp_path):
+    _, rt = build
+    gf = gfm.read_gain_file(VALID)
+    traj = tr.circle(gf.params, tr.ticks(2.0))
+    th = np.asarray(traj.theta).copy()
+    th[1000:, 0] += 0.3
+    ref = runner.write_reference_csv(tmp_path / "ref.csv", (th, traj.omega, traj.alpha))
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--reference", ref],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "tick 1000" in proc.stderr and "jumps" in proc.stderr
+
+
+def test_sigint_exits_130_after_the_controlled_stop(build, tmp_path):
+    import signal
+    import time
+
+    _, rt = build
+    log = tmp_path / "run.csv"
+    proc = subprocess.Popen([str(rt), "run", "--gains", str(VALID), "--duration", "10",
+                             "--no-rt", "--log", str(log)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err
+    stats = json.loads((tmp_path / "run.json").read_text())
+    assert stats["interrupted"] and stats["stopped_tick"] - stats["stop_tick"] == 1000
+    data = runner.read_csv(log)
+    tau = np.column_stack([data["tau2"], data["tau5"]])
+    w_ref = np.column_stack([data["omega2_ref"], data["omega5_ref"]])
+    assert np.all(tau[-1] == 0) and np.abs(tau[-2]).max() > 0  # held until the end
+    assert np.all(w_ref[-100:] == 0)  # the stop's reference came to rest
+
+
+# ---- fivebar-rt command line --------------------------------------------------------------
+
+def test_log_named_json_keeps_its_log(build, tmp_path):
+    _, rt = build
+    log = tmp_path / "out.json"
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--duration", "0.5",
+                           "--log", str(log)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert log.read_text().startswith("# fivebar-rt run")  # the CSV log, not the statistics
+    assert json.loads((tmp_path / "out.stats.json").read_text())["ticks_run"] == 500
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--log", "/nonexistent/x.csv"], "/nonexistent/x.csv: cannot create"),
+    (["--substeps", "5abc"], "--substeps"),
+    (["--substeps", "0"], "--substeps"),
+    (["--priority", "49x"], "--priority"),
+    (["--lose-encoder-at", "12q"], "--lose-encoder-at"),
+])
+def test_bad_run_options_fail_before_the_run(build, tmp_path, args, needle):
+    _, rt = build
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--duration", "10", *args],
+                          capture_output=True, text=True, timeout=5)  # 10 s if it ran
+    assert proc.returncode == 2 and needle in proc.stderr and "ticks at" not in proc.stdout
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf", "1e999"])
+def test_eval_refuses_nonfinite_rows(build, bad):
+    _, rt = build
+    row = ["0.8", "2.1"] + ["0"] * 10
+    row[8] = bad
+    text = ",".join(runner.EVAL_COLUMNS) + "\n" + ",".join(row) + "\n"
+    proc = subprocess.run([str(rt), "eval", "--gains", str(VALID)], input=text,
+                          capture_output=True, text=True, timeout=10)
+    assert proc.returncode == 2 and "NaN or inf" in proc.stderr
+    assert proc.stdout.strip().splitlines()[1:] == []  # no torque row written
+
+
+@pytest.mark.parametrize("backend", ["foo", "epos2"])
+def test_bad_backend_does_not_leak_under_asan(sanitized_build, tmp_path, backend):
+    """LeakSanitizer (on with ASan on Linux) reports any allocation not freed at exit."""
+    import os
+
+    robot = tmp_path / "robot.toml"
+    gf = gfm.read_gain_file(VALID)
+    gfm.write_robot_file(robot, gf.params, name=gf.robot_name)
+    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0")
+    proc = subprocess.run([str(sanitized_build / "fivebar-rt"), "run", "--gains", str(VALID),
+                           "--backend", backend, "--robot", str(robot), "--duration", "1",
+                           "--log", str(tmp_path / "run.csv")], capture_output=True, text=True,
+                          timeout=60, env=env)
+    assert proc.returncode == (2 if backend == "foo" else 3), proc.stderr
+    assert "LeakSanitizer" not in proc.stderr and "AddressSanitizer" not in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.toml"]  # no half-written log

@@ -82,10 +82,28 @@ add_test(NAME rt_safe_state_on_lost_encoder
   COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --duration 1
           --lose-encoder-at 100)
 set_tests_properties(rt_safe_state_on_lost_encoder PROPERTIES WILL_FAIL TRUE)
+# each monitor latches its named fault on its injected fault (exit 1, the fault on stderr)
+foreach(case "block-at;1500;stuck_encoder" "freeze-encoder-at;1500;stuck_encoder"
+        "reference-jump-at;1500:0.3;tracking_error" "payload;2.0;saturation_time"
+        "miss-deadlines-at;1500:5;overrun" "fail-torque-write-at;1500;torque_write")
+  list(GET case 0 option)
+  list(GET case 1 value)
+  list(GET case 2 fault)
+  add_test(NAME rt_fault_${fault}_on_${option}
+    COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --duration 3
+            --${option} ${value})
+  set_tests_properties(rt_fault_${fault}_on_${option} PROPERTIES
+    PASS_REGULAR_EXPRESSION "fault at tick [0-9]+: ${fault}")
+endforeach()
+add_test(NAME rt_refuses_unreachable_circle
+  COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --circle-center 0.0775,0.60)
+set_tests_properties(rt_refuses_unreachable_circle PROPERTIES WILL_FAIL TRUE)
 add_test(NAME rt_epos2_stub_refuses
   COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --backend epos2 --duration 1)
 set_tests_properties(rt_epos2_stub_refuses PROPERTIES WILL_FAIL TRUE)
 add_test(NAME rt_check_plant COMMAND fivebar-rt check --plant ${TDATA}/valid_plant.toml)
+add_test(NAME rt_check_robot
+  COMMAND fivebar-rt check --gains ${TDATA}/valid_gains.toml --robot ${TDATA}/valid_robot.toml)
 add_test(NAME fuzz_loader_random_smoke
   COMMAND fuzz_loader_random -seconds=2 ${CORPUS})
 

@@ -37,7 +37,7 @@ RUNTIME_LIMITS = (
                  "|theta_ref - theta_m| above it: tracking_error fault"),
     RuntimeLimit("saturation_time_limit", "f", 0, Range(1e-3, 1.0), "s", "0.1 s",
                  "a joint's torque saturated for longer: saturation_time fault"),
-    RuntimeLimit("stuck_encoder_time", "f", 0, Range(1e-3, 1.0), "s", "0.05 s",
+    RuntimeLimit("stuck_encoder_time", "f", 0, Range(1e-3, 1.0), "s", "0.02 s",
                  "window of the stuck-encoder monitor"),
     RuntimeLimit("stuck_encoder_counts", "i", 0, Range(1, 10000), "counts", "4 counts",
                  "a joint saturated over the whole window that moved fewer counts: "
@@ -64,7 +64,7 @@ def default_limits() -> dict:
         "singularity_margin": 0.05,
         "tracking_error_limit": [vmax * 0.01, vmax * 0.01],
         "saturation_time_limit": 0.1,
-        "stuck_encoder_time": 0.05,
+        "stuck_encoder_time": 0.02,
         "stuck_encoder_counts": 4,
         "overrun_limit": 3,
         "stop_mode": STOP_HOLD,

@@ -1,5 +1,6 @@
 /* The discrete CTC controller: fivebar_jax/control.py, operation for operation, plus the
- * runtime's safety monitors (fb_controller_tick). No allocation, no I/O. */
+ * runtime's monitors and controlled stop (fb_controller_tick_dt; the faults and limits are
+ * fivebar_jax/spec's FAULTS and RUNTIME_LIMITS). No allocation, no I/O. */
 #include <math.h>
 #include <string.h>
 
@@ -87,21 +88,28 @@ static void measure(const fb_controller *ctl, const double theta[2], double thet
     }
 }
 
+static void monitor_reset(fb_monitor_state *m)
+{
+    memset(m, 0, sizeof *m);
+    m->stop_tick = -1;
+}
+
 void fb_controller_init(fb_controller *ctl, const double theta_reading[2])
 {
     memset(&ctl->state, 0, sizeof ctl->state);
     measure(ctl, theta_reading, ctl->state.theta_prev);
+    monitor_reset(&ctl->monitor);
     ctl->fault = FB_FAULT_NONE;
     ctl->fault_tick = -1;
     ctl->tick = 0;
 }
 
-/* controller_step from the link directions d of theta_m */
-static void step_d(const fb_controller *ctl, fb_controller_state *s, const double theta_m[2],
-                   const fb__directions_t *d, const double th_ref[2], const double w_ref[2],
-                   const double a_ref[2], fb_tick_output *out)
+/* controller_step from the link directions d of theta_m, over dt since the last reading */
+static void step_d(const fb_controller *ctl, fb_controller_state *s, double dt,
+                   const double theta_m[2], const fb__directions_t *d, const double th_ref[2],
+                   const double w_ref[2], const double a_ref[2], fb_tick_output *out)
 {
-    double dt = ctl->dt, a = ctl->filter_a, lim = ctl->config.integral_limit;
+    double a = ctl->filter_a, lim = ctl->config.integral_limit;
     int j;
     for (j = 0; j < 2; ++j) {
         double omega_raw = (theta_m[j] - s->theta_prev[j]) / dt;
@@ -135,11 +143,11 @@ void fb_controller_step(const fb_controller *ctl, fb_controller_state *s,
 {
     fb__directions_t d;
     fb__directions(&ctl->model, theta_m, &d);
-    step_d(ctl, s, theta_m, &d, th_ref, w_ref, a_ref, out);
+    step_d(ctl, s, ctl->dt, theta_m, &d, th_ref, w_ref, a_ref, out);
 }
 
-/* The safety monitors before a step; d receives the link directions of theta_m. */
-static fb_fault check_before_step(const fb_controller *ctl, const double theta_m[2],
+/* The monitors before a step; d receives the link directions of theta_m. */
+static fb_fault check_before_step(const fb_controller *ctl, double dt, const double theta_m[2],
                                   const double th_ref[2], const double w_ref[2],
                                   const double a_ref[2], fb__directions_t *d)
 {
@@ -148,7 +156,7 @@ static fb_fault check_before_step(const fb_controller *ctl, const double theta_m
     if (!finite2(theta_m) || !finite2(th_ref) || !finite2(w_ref) || !finite2(a_ref))
         return FB_FAULT_NONFINITE;
     for (j = 0; j < 2; ++j) {
-        double omega_raw = (theta_m[j] - ctl->state.theta_prev[j]) / ctl->dt;
+        double omega_raw = (theta_m[j] - ctl->state.theta_prev[j]) / dt;
         if (!(fabs(omega_raw) <= ctl->limits.max_velocity[j]))
             return FB_FAULT_OVERSPEED;
     }
@@ -160,40 +168,169 @@ static fb_fault check_before_step(const fb_controller *ctl, const double theta_m
     return FB_FAULT_NONE;
 }
 
+/* The monitors on the step's outcome: stuck encoder, saturation time, tracking error. */
+static fb_fault check_after_step(fb_controller *ctl, const double th_ref[2],
+                                 const fb_tick_output *out)
+{
+    const fb_limits *lim = &ctl->limits;
+    fb_monitor_state *m = &ctl->monitor;
+    int j;
+    for (j = 0; j < 2; ++j) {
+        if (out->tau_cmd[j] != out->tau_sat[j]) {
+            if (m->saturated_ticks[j] == 0) m->saturation_theta[j] = out->theta_m[j];
+            m->saturated_ticks[j]++;
+        } else {
+            m->saturated_ticks[j] = 0;
+        }
+    }
+    for (j = 0; j < 2; ++j) {
+        double saturated_s = (double)m->saturated_ticks[j] * ctl->dt;
+        double count = 2.0 * FB_PI / ctl->model.act.encoder_counts[j];
+        /* full torque for the window and the encoder saw (almost) no motion: the robot is
+         * blocked or the encoder no longer follows it */
+        if (saturated_s >= lim->stuck_encoder_time
+            && fabs(out->theta_m[j] - m->saturation_theta[j])
+                   < (double)lim->stuck_encoder_counts * count)
+            return FB_FAULT_STUCK_ENCODER;
+    }
+    for (j = 0; j < 2; ++j)
+        if ((double)m->saturated_ticks[j] * ctl->dt > lim->saturation_time_limit)
+            return FB_FAULT_SATURATION_TIME;
+    for (j = 0; j < 2; ++j)
+        if (!(fabs(th_ref[j] - out->theta_m[j]) <= lim->tracking_error_limit[j]))
+            return FB_FAULT_TRACKING_ERROR;
+    return FB_FAULT_NONE;
+}
+
+static void latch(fb_controller *ctl, fb_fault fault)
+{
+    if (ctl->fault != FB_FAULT_NONE || fault == FB_FAULT_NONE) return;
+    ctl->fault = fault;
+    ctl->fault_tick = ctl->tick;
+}
+
+static void begin_stop(fb_controller *ctl)
+{
+    fb_monitor_state *m = &ctl->monitor;
+    if (m->stopping || m->stopped) return;
+    if (ctl->limits.stop_mode != FB_STOP_HOLD) {
+        m->stopped = 1;
+        return;
+    }
+    m->stopping = 1;
+    m->stop_tick = ctl->tick;
+    m->stop_theta[0] = ctl->state.theta_prev[0];
+    m->stop_theta[1] = ctl->state.theta_prev[1];
+    m->stop_omega[0] = ctl->state.omega[0];
+    m->stop_omega[1] = ctl->state.omega[1];
+    /* the integral of the tracking error that led here would push on: start the hold from 0 */
+    ctl->state.int_e[0] = ctl->state.int_e[1] = 0.0;
+}
+
+void fb_controller_fault(fb_controller *ctl, fb_fault fault)
+{
+    latch(ctl, fault);
+    if (fault == FB_FAULT_NONE) return;
+    if (FB_FAULT_CONTROLLED_STOP[fault] && !ctl->monitor.stopped)
+        begin_stop(ctl);
+    else
+        ctl->monitor.stopping = 0, ctl->monitor.stopped = 1;
+}
+
+void fb_controller_request_stop(fb_controller *ctl) { begin_stop(ctl); }
+
+int fb_controller_stopped(const fb_controller *ctl) { return ctl->monitor.stopped; }
+
+int fb_controller_stopping(const fb_controller *ctl) { return ctl->monitor.stopping; }
+
+/* The reference of the controlled stop, tau seconds after it began: per joint, constant
+ * deceleration from the measured velocity to rest, then rest. */
+static void stop_reference(const fb_controller *ctl, double tau, double th[2], double w[2],
+                           double a[2])
+{
+    const fb_monitor_state *m = &ctl->monitor;
+    int j;
+    for (j = 0; j < 2; ++j) {
+        double w0 = m->stop_omega[j], dec = ctl->limits.stop_deceleration[j];
+        double sgn = w0 > 0 ? 1.0 : (w0 < 0 ? -1.0 : 0.0);
+        double t_rest = fabs(w0) / dec;
+        double t = tau < t_rest ? tau : t_rest;
+        th[j] = m->stop_theta[j] + w0 * t - 0.5 * sgn * dec * t * t;
+        w[j] = tau < t_rest ? w0 - sgn * dec * tau : 0.0;
+        a[j] = tau < t_rest ? -sgn * dec : 0.0;
+    }
+}
+
+void fb_controller_stop_reference(const fb_controller *ctl, double th[2], double w[2],
+                                  double a[2])
+{
+    long ticks = ctl->tick - 1 - ctl->monitor.stop_tick;
+    stop_reference(ctl, (double)(ticks > 0 ? ticks : 0) * ctl->dt, th, w, a);
+}
+
+fb_fault fb_controller_tick_dt(fb_controller *ctl, double dt_read, const double theta_reading[2],
+                               int encoder_ok, const double th_ref_in[2],
+                               const double w_ref_in[2], const double a_ref_in[2],
+                               fb_tick_output *out)
+{
+    fb_monitor_state *m = &ctl->monitor;
+    double theta_m[2] = {0.0, 0.0}, stop_th[2], stop_w[2], stop_a[2];
+    const double *th_ref = th_ref_in, *w_ref = w_ref_in, *a_ref = a_ref_in;
+    double dt = dt_read > 0.0 && isfinite(dt_read) ? dt_read : ctl->dt;
+    fb_fault found = FB_FAULT_NONE;
+    fb__directions_t d;
+
+    if (m->stopping && (double)(ctl->tick - m->stop_tick) * ctl->dt >= ctl->limits.hold_time) {
+        m->stopping = 0;
+        m->stopped = 1;
+    }
+    if (m->stopping) {
+        stop_reference(ctl, (double)(ctl->tick - m->stop_tick) * ctl->dt, stop_th, stop_w,
+                       stop_a);
+        th_ref = stop_th, w_ref = stop_w, a_ref = stop_a;
+    }
+    if (!m->stopped) {
+        if (!encoder_ok) {
+            found = FB_FAULT_ENCODER_LOST;
+        } else {
+            measure(ctl, theta_reading, theta_m);
+            found = check_before_step(ctl, dt, theta_m, th_ref, w_ref, a_ref, &d);
+        }
+    }
+    if (!m->stopped && found == FB_FAULT_NONE) {
+        fb_controller_state next = ctl->state;
+        step_d(ctl, &next, dt, theta_m, &d, th_ref, w_ref, a_ref, out);
+        if (!finite2(out->tau_cmd) || !finite2(out->omega) || !finite2(out->int_e)) {
+            found = FB_FAULT_NONFINITE;
+        } else {
+            ctl->state = next;
+            found = check_after_step(ctl, th_ref, out);
+            /* while stopping only what makes the hold unsafe ends it: a robot that does not
+             * move under full torque, or saturation beyond the limit */
+            if (m->stopping && found == FB_FAULT_TRACKING_ERROR) found = FB_FAULT_NONE;
+            if (m->stopping && found != FB_FAULT_NONE) {
+                m->stopping = 0;
+                m->stopped = 1;
+                latch(ctl, found);
+                found = FB_FAULT_NONE;
+            }
+        }
+    }
+    if (found != FB_FAULT_NONE) fb_controller_fault(ctl, found);
+    if (m->stopped || (found != FB_FAULT_NONE && !m->stopping)) {
+        /* zero torque from here on */
+        memset(out, 0, sizeof *out);
+        out->theta_m[0] = theta_m[0];
+        out->theta_m[1] = theta_m[1];
+    }
+    ctl->tick++;
+    return ctl->fault;
+}
+
 fb_fault fb_controller_tick(fb_controller *ctl, const double theta_reading[2], int encoder_ok,
                             const double th_ref[2], const double w_ref[2],
                             const double a_ref[2], fb_tick_output *out)
 {
-    fb_fault fault = ctl->fault;
-    double theta_m[2] = {0.0, 0.0};
-    fb__directions_t d;
-
-    if (fault == FB_FAULT_NONE) {
-        if (!encoder_ok) {
-            fault = FB_FAULT_ENCODER_LOST;
-        } else {
-            measure(ctl, theta_reading, theta_m);
-            fault = check_before_step(ctl, theta_m, th_ref, w_ref, a_ref, &d);
-        }
-    }
-    if (fault == FB_FAULT_NONE) {
-        fb_controller_state next = ctl->state;
-        step_d(ctl, &next, theta_m, &d, th_ref, w_ref, a_ref, out);
-        if (!finite2(out->tau_cmd) || !finite2(out->omega) || !finite2(out->int_e))
-            fault = FB_FAULT_NONFINITE;
-        else
-            ctl->state = next;
-    }
-    if (fault != FB_FAULT_NONE) {
-        /* safe state: zero torque, fault latched */
-        memset(out, 0, sizeof *out);
-        out->theta_m[0] = theta_m[0];
-        out->theta_m[1] = theta_m[1];
-        if (ctl->fault == FB_FAULT_NONE) {
-            ctl->fault = fault;
-            ctl->fault_tick = ctl->tick;
-        }
-    }
-    ctl->tick++;
-    return ctl->fault;
+    return fb_controller_tick_dt(ctl, ctl->dt, theta_reading, encoder_ok, th_ref, w_ref, a_ref,
+                                 out);
 }

@@ -27,6 +27,7 @@
 #define EXIT_FAULT 1
 #define EXIT_USAGE 2
 #define EXIT_HW 3
+#define EXIT_INTERRUPTED 130
 
 static const char *USAGE =
     "usage: fivebar-rt COMMAND --gains FILE [options]\n"
@@ -64,7 +65,16 @@ static const char *USAGE =
     "  --fast                  no sleeping, no real-time setup (tests)\n"
     "  --no-rt                 skip SCHED_FIFO and mlockall\n"
     "  --priority N            SCHED_FIFO priority (default 49)\n"
-    "  --lose-encoder-at K     simulated robot: report a lost encoder at tick K (tests)\n";
+    "fault injection (simulated robot only; tests of the monitors):\n"
+    "  --lose-encoder-at K     report a lost encoder at tick K\n"
+    "  --block-at K            the robot is blocked from tick K on\n"
+    "  --freeze-encoder-at K   the encoder repeats its reading from tick K on\n"
+    "  --reference-jump-at K:A theta2_ref jumps by A rad at tick K (after the reference check)\n"
+    "  --payload KG            the simulated robot carries KG at P (the model does not)\n"
+    "  --miss-deadlines-at K:N N ticks from tick K come one period late\n"
+    "  --fail-torque-write-at K  the torque write fails from tick K on\n"
+    "exit status: 0 ok, 1 a fault latched (named on stderr), 2 bad usage or input, 3 hardware\n"
+    "unavailable, 130 interrupted (SIGINT/SIGTERM) after the controlled stop\n";
 
 typedef struct {
     const char *command;
@@ -76,7 +86,11 @@ typedef struct {
     int substeps, fast, realtime, priority;
     double theta0[2], omega0[2];
     int have_theta0, have_omega0;
-    long lose_encoder_at;
+    fb_sim_faults faults;      /* --lose-encoder-at, --block-at, ... (simulated robot only) */
+    long reference_jump_at;    /* --reference-jump-at K:A: A rad on theta2_ref from tick K */
+    double reference_jump;
+    double payload;            /* --payload KG: the simulated robot's payload; < 0: the model's */
+    int injecting;             /* any of these given */
 } options;
 
 static int usage_error(const char *fmt, ...)
@@ -96,6 +110,27 @@ static int parse_double(const char *s, double *out)
     errno = 0;
     *out = strtod(s, &end);
     return end != s && *end == '\0' && errno == 0 && isfinite(*out);
+}
+
+/* A whole decimal integer in [lo, hi] ("5abc", "", "1e3" are not). */
+static int parse_long(const char *s, long lo, long hi, long *out)
+{
+    char *end;
+    errno = 0;
+    *out = strtol(s, &end, 10);
+    return end != s && *end == '\0' && errno == 0 && *out >= lo && *out <= hi;
+}
+
+/* "K:X": a tick and a number */
+static int parse_tick_value(const char *s, long *tick, double *value)
+{
+    char buf[128], *colon;
+    if (strlen(s) >= sizeof buf) return 0;
+    strcpy(buf, s);
+    colon = strchr(buf, ':');
+    if (!colon) return 0;
+    *colon = '\0';
+    return parse_long(buf, 0, 1000000000L, tick) && parse_double(colon + 1, value);
 }
 
 static int parse_pair(const char *s, double out[2])
@@ -120,7 +155,10 @@ static int parse_options(int argc, char **argv, options *o)
     o->realtime = 1;
     o->priority = 49;
     o->duration = 10.0;
-    o->lose_encoder_at = -1;
+    o->faults.lose_encoder_at = o->faults.block_at = o->faults.freeze_encoder_at = -1;
+    o->faults.miss_deadlines_at = o->faults.fail_torque_write_at = -1;
+    o->reference_jump_at = -1;
+    o->payload = -1.0;
     fb_circle_paper(&o->circle);
     if (argc < 2) return usage_error("no command (try: fivebar-rt help)");
     o->command = argv[1];
@@ -164,18 +202,45 @@ static int parse_options(int argc, char **argv, options *o)
                 return usage_error("--duration must be a positive number, got '%s'", v);
             o->have_duration = 1;
         } else if (strcmp(a, "--substeps") == 0) {
+            long n;
             NEED_VALUE;
-            o->substeps = atoi(v);
-            if (o->substeps < 1 || o->substeps > 1000)
-                return usage_error("--substeps must be in 1..1000, got '%s'", v);
+            if (!parse_long(v, 1, 1000, &n))
+                return usage_error("--substeps must be an integer in 1..1000, got '%s'", v);
+            o->substeps = (int)n;
         } else if (strcmp(a, "--priority") == 0) {
+            long n;
             NEED_VALUE;
-            o->priority = atoi(v);
-            if (o->priority < 1 || o->priority > 99)
-                return usage_error("--priority must be in 1..99, got '%s'", v);
-        } else if (strcmp(a, "--lose-encoder-at") == 0) {
+            if (!parse_long(v, 1, 99, &n))
+                return usage_error("--priority must be an integer in 1..99, got '%s'", v);
+            o->priority = (int)n;
+        } else if (strcmp(a, "--lose-encoder-at") == 0 || strcmp(a, "--block-at") == 0
+                   || strcmp(a, "--freeze-encoder-at") == 0
+                   || strcmp(a, "--fail-torque-write-at") == 0) {
+            long *at = strcmp(a, "--lose-encoder-at") == 0   ? &o->faults.lose_encoder_at
+                       : strcmp(a, "--block-at") == 0        ? &o->faults.block_at
+                       : strcmp(a, "--freeze-encoder-at") == 0 ? &o->faults.freeze_encoder_at
+                                                               : &o->faults.fail_torque_write_at;
             NEED_VALUE;
-            o->lose_encoder_at = atol(v);
+            if (!parse_long(v, 0, 1000000000L, at))
+                return usage_error("%s needs a tick (integer >= 0), got '%s'", a, v);
+            o->injecting = 1;
+        } else if (strcmp(a, "--miss-deadlines-at") == 0) {
+            double n;
+            NEED_VALUE;
+            if (!parse_tick_value(v, &o->faults.miss_deadlines_at, &n) || n < 1 || n != floor(n))
+                return usage_error("--miss-deadlines-at needs K:N (tick, count >= 1), got '%s'", v);
+            o->faults.miss_deadlines = (long)n;
+            o->injecting = 1;
+        } else if (strcmp(a, "--reference-jump-at") == 0) {
+            NEED_VALUE;
+            if (!parse_tick_value(v, &o->reference_jump_at, &o->reference_jump))
+                return usage_error("--reference-jump-at needs K:A (tick, rad), got '%s'", v);
+            o->injecting = 1;
+        } else if (strcmp(a, "--payload") == 0) {
+            NEED_VALUE;
+            if (!parse_double(v, &o->payload) || o->payload < 0)
+                return usage_error("--payload must be a mass >= 0 [kg], got '%s'", v);
+            o->injecting = 1;
         } else if (strcmp(a, "--theta0") == 0) {
             NEED_VALUE;
             if (!parse_pair(v, o->theta0)) return usage_error("--theta0 needs A,B, got '%s'", v);
@@ -272,6 +337,10 @@ static int read_row(FILE *in, double *x, int n, char **line, size_t *cap, long *
             x[i] = strtod(p, &end);
             if (end == p) {
                 usage_error("line %ld: column %d is not a number", *lineno, i + 1);
+                return -1;
+            }
+            if (!isfinite(x[i])) {
+                usage_error("line %ld: column %d is NaN or inf (or overflows)", *lineno, i + 1);
                 return -1;
             }
             p = end;
@@ -591,20 +660,6 @@ static int atomic_commit(atomic_file *a)
     return 0;
 }
 
-static int write_table(const char *path, const char *comment, const char *header,
-                       const double *data, long rows, int cols)
-{
-    atomic_file a;
-    long k;
-    if (atomic_open(&a, path) != 0)
-        return usage_error("%s: cannot create (%s)", path, strerror(errno));
-    if (comment) fprintf(a.f, "%s", comment);
-    fprintf(a.f, "%s\n", header);
-    for (k = 0; k < rows; ++k) print_row(a.f, data + (size_t)k * cols, cols);
-    if (atomic_commit(&a) != 0) return usage_error("%s: write failed", path);
-    return 0;
-}
-
 static void json_string(FILE *f, const char *s)
 {
     fputc('"', f);
@@ -621,16 +676,12 @@ static void json_pair(FILE *f, const double v[2])
     fprintf(f, "[%.17g, %.17g]", v[0], v[1]);
 }
 
-static int write_stats_json(const char *path, const options *o, const fb_gain_file *gf,
+static int write_stats_json(atomic_file *a, const options *o, const fb_gain_file *gf,
                             const fb_loop_stats *s, const char *backend)
 {
-    atomic_file a;
-    FILE *f;
+    FILE *f = a->f;
     double rms[2], sat[2];
     int j;
-    if (atomic_open(&a, path) != 0)
-        return usage_error("%s: cannot create (%s)", path, strerror(errno));
-    f = a.f;
     for (j = 0; j < 2; ++j) {
         rms[j] = s->ticks_run ? sqrt(s->sse[j] / (double)s->ticks_run) : 0.0;
         sat[j] = (double)s->saturated_ticks[j];
@@ -655,6 +706,10 @@ static int write_stats_json(const char *path, const options *o, const fb_gain_fi
             s->ticks_run);
     fprintf(f, "  \"fault\": \"%s\",\n  \"fault_tick\": %ld,\n", fb_fault_name(s->fault),
             s->fault_tick);
+    fprintf(f, "  \"interrupted\": %s,\n  \"stop_mode\": \"%s\",\n  \"stop_tick\": %ld,\n"
+               "  \"stopped_tick\": %ld,\n", s->interrupted ? "true" : "false",
+            gf->limits.stop_mode == FB_STOP_HOLD ? "hold" : "zero", s->stop_tick,
+            s->stopped_tick);
     fprintf(f, "  \"tracking\": {\"max_error_rad\": ");
     json_pair(f, s->max_error);
     fprintf(f, ", \"rms_error_rad\": ");
@@ -666,8 +721,8 @@ static int write_stats_json(const char *path, const options *o, const fb_gain_fi
     fprintf(f, "},\n  \"loop\": {\n");
     fprintf(f, "    \"sched_fifo\": %s,\n    \"priority\": %d,\n    \"mlockall\": %s,\n",
             s->sched_fifo ? "true" : "false", o->priority, s->mlocked ? "true" : "false");
-    fprintf(f, "    \"overruns\": %ld,\n    \"missed_deadlines\": %ld,\n", s->overruns,
-            s->missed_deadlines);
+    fprintf(f, "    \"overruns\": %ld,\n    \"missed_deadlines\": %ld,\n    \"late_ticks\": %ld,\n",
+            s->overruns, s->missed_deadlines, s->late_ticks);
     if (o->fast) {
         fprintf(f, "    \"latency_ns\": null,\n    \"period_jitter_ns\": null,\n");
     } else {
@@ -689,7 +744,7 @@ static int write_stats_json(const char *path, const options *o, const fb_gain_fi
     fprintf(f, "    \"warnings\": ");
     json_string(f, s->warnings);
     fprintf(f, "\n  }\n}\n");
-    if (atomic_commit(&a) != 0) return usage_error("%s: write failed", path);
+    if (atomic_commit(a) != 0) return usage_error("%s: write failed", a->path);
     return 0;
 }
 
@@ -699,27 +754,162 @@ static void on_signal(int sig)
     fb_loop_request_stop();
 }
 
+/* Every tick of the reference before the loop moves the robot: finite, reachable (assemblable,
+ * singularity measures above the margin), within max_velocity, continuous (no step larger than
+ * max_velocity allows in a tick) and starting at the robot (within tracking_error_limit of the
+ * start-up reading). A circle partly outside the workspace is refused here, not mid-path. */
+static int check_reference(const options *o, const fb_gain_file *gf, reference_source *ref,
+                           long ticks, const double start[2])
+{
+    const fb_limits *lim = &gf->limits;
+    const double dt = 1.0 / gf->controller.rate_hz;
+    double prev[2] = {0.0, 0.0};
+    long k;
+    for (k = 0; k < ticks; ++k) {
+        double th[2], w[2], a[2], type1, type2, t = (double)k / gf->controller.rate_hz;
+        int j;
+        if (!reference_at(ref, k, t, th, w, a)) break;
+        if (!(isfinite(th[0]) && isfinite(th[1]) && isfinite(w[0]) && isfinite(w[1])
+              && isfinite(a[0]) && isfinite(a[1])))
+            return usage_error("reference %s, tick %ld (t = %g s): not reachable (outside the "
+                               "workspace, NaN or inf); nothing moved", o->reference, k, t);
+        fb_singularity_measures(&gf->model, th, &type1, &type2);
+        if (!(type1 >= lim->singularity_margin && type2 >= lim->singularity_margin))
+            return usage_error("reference %s, tick %ld (t = %g s): singularity measures %.3g, "
+                               "%.3g below the margin %g; nothing moved", o->reference, k, t,
+                               type1, type2, lim->singularity_margin);
+        for (j = 0; j < 2; ++j) {
+            if (!(fabs(w[j]) <= lim->max_velocity[j]))
+                return usage_error("reference %s, tick %ld (t = %g s): omega%d_ref = %g rad/s "
+                                   "beyond max_velocity %g; nothing moved", o->reference, k, t,
+                                   j == 0 ? 2 : 5, w[j], lim->max_velocity[j]);
+            if (k > 0 && !(fabs(th[j] - prev[j]) <= lim->max_velocity[j] * dt))
+                return usage_error("reference %s, tick %ld (t = %g s): theta%d_ref jumps %g rad "
+                                   "in one tick (max_velocity allows %g); nothing moved",
+                                   o->reference, k, t, j == 0 ? 2 : 5, th[j] - prev[j],
+                                   lim->max_velocity[j] * dt);
+            if (k == 0 && !(fabs(th[j] - start[j]) <= lim->tracking_error_limit[j]))
+                return usage_error("reference %s starts %g rad from the robot at joint %d "
+                                   "(tracking_error_limit %g); nothing moved", o->reference,
+                                   th[j] - start[j], j == 0 ? 2 : 5, lim->tracking_error_limit[j]);
+            prev[j] = th[j];
+        }
+    }
+    return 0;
+}
+
+/* The injected reference fault wraps the checked reference. */
+typedef struct {
+    reference_source *inner;
+    long jump_at;
+    double jump;
+} injected_reference;
+
+static int injected_reference_at(void *ctx, long k, double t, double th[2], double w[2],
+                                 double a[2])
+{
+    injected_reference *r = (injected_reference *)ctx;
+    if (!reference_at(r->inner, k, t, th, w, a)) return 0;
+    if (r->jump_at >= 0 && k >= r->jump_at) th[0] += r->jump;
+    return 1;
+}
+
+/* The outputs of a run, opened (and so checked) before it starts. */
+typedef struct {
+    atomic_file log, truth, stats;
+    int have_log, have_truth, have_stats;
+    char stats_path[4096];
+} run_outputs;
+
+static int same_path(const char *a, const char *b) { return a && b && strcmp(a, b) == 0; }
+
+static int open_outputs(const options *o, run_outputs *out)
+{
+    memset(out, 0, sizeof *out);
+    if (o->stats) {
+        snprintf(out->stats_path, sizeof out->stats_path, "%s", o->stats);
+    } else if (o->log) {
+        /* the log's sidecar NAME.json, unless that is the log itself (--log out.json) */
+        const char *dot = strrchr(o->log, '.'), *slash = strrchr(o->log, '/');
+        size_t stem = (dot && (!slash || dot > slash)) ? (size_t)(dot - o->log) : strlen(o->log);
+        snprintf(out->stats_path, sizeof out->stats_path, "%.*s.json", (int)stem, o->log);
+        if (same_path(out->stats_path, o->log))
+            snprintf(out->stats_path, sizeof out->stats_path, "%.*s.stats.json", (int)stem,
+                     o->log);
+    }
+    if (same_path(o->log, o->truth) || same_path(o->log, out->stats_path)
+        || same_path(o->truth, out->stats_path))
+        return usage_error("--log, --truth and --stats must name different files");
+    if (o->log) {
+        if (atomic_open(&out->log, o->log) != 0)
+            return usage_error("%s: cannot create (%s)", o->log, strerror(errno));
+        out->have_log = 1;
+    }
+    if (o->truth) {
+        if (atomic_open(&out->truth, o->truth) != 0)
+            return usage_error("%s: cannot create (%s)", o->truth, strerror(errno));
+        out->have_truth = 1;
+    }
+    if (out->stats_path[0]) {
+        if (atomic_open(&out->stats, out->stats_path) != 0)
+            return usage_error("%s: cannot create (%s)", out->stats_path, strerror(errno));
+        out->have_stats = 1;
+    }
+    return 0;
+}
+
+static void discard_outputs(run_outputs *out)
+{
+    atomic_file *files[3];
+    int have[3], i;
+    files[0] = &out->log, files[1] = &out->truth, files[2] = &out->stats;
+    have[0] = out->have_log, have[1] = out->have_truth, have[2] = out->have_stats;
+    for (i = 0; i < 3; ++i)
+        if (have[i]) {
+            fclose(files[i]->f);
+            unlink(files[i]->tmp);
+        }
+    out->have_log = out->have_truth = out->have_stats = 0;
+}
+
+static int write_table_to(atomic_file *a, const char *comment, const char *header,
+                          const double *data, long rows, int cols)
+{
+    long k;
+    if (comment) fprintf(a->f, "%s", comment);
+    fprintf(a->f, "%s\n", header);
+    for (k = 0; k < rows; ++k) print_row(a->f, data + (size_t)k * cols, cols);
+    if (atomic_commit(a) != 0) return usage_error("%s: write failed", a->path);
+    return 0;
+}
+
 static int cmd_run(const options *o)
 {
     static fb_loop_stats stats; /* large: histograms */
     static fb_controller ctl;
     static fb_sim_backend sim;
-    fb_gain_file gf;
-    fb_plant_file pf;
+    static fb_gain_file gf;
+    static fb_plant_file pf;
     fb_hw hw;
     fb_loop_config cfg;
     reference_source ref;
+    injected_reference inj;
+    run_outputs out;
     double *table = NULL, *log = NULL, *truth = NULL, theta0[2], omega0[2] = {0.0, 0.0};
-    double th_r[2], w_r[2], a_r[2];
-    long rows = 0, ticks;
-    const fb_model *plant_model;
-    char stats_path[4096];
-    int rc, j;
-    if (strcmp(o->backend, "sim") != 0 && strcmp(o->backend, "epos2") != 0)
+    double th_r[2], w_r[2], a_r[2], reading[2];
+    long rows = 0, ticks, capacity;
+    fb_model plant_model;
+    int rc, j, sim_backend = strcmp(o->backend, "sim") == 0, hw_open = 0;
+
+    memset(&out, 0, sizeof out);
+    if (!sim_backend && strcmp(o->backend, "epos2") != 0)
         return usage_error("--backend must be sim or epos2, got '%s'", o->backend);
-    if (strcmp(o->backend, "epos2") == 0 && !o->robot)
+    if (!sim_backend && !o->robot)
         return usage_error("--backend epos2 needs --robot ROBOT.toml (the robot's name and model "
                            "hash, which the gain file must match)");
+    if (!sim_backend && (o->injecting || o->truth || o->plant))
+        return usage_error("fault injection, --truth and --plant need the simulated robot "
+                           "(--backend sim)");
     if ((rc = load_gains(o, &gf))) return rc;
 
     memset(&ref, 0, sizeof ref);
@@ -733,68 +923,75 @@ static int cmd_run(const options *o)
     }
     ticks = table && !o->have_duration ? rows : lround(o->duration * gf.controller.rate_hz);
     if (table && ticks > rows) {
-        free(table);
-        return usage_error("%s has %ld ticks, fewer than --duration %g s needs (%ld)",
-                           o->reference, rows, o->duration, ticks);
+        rc = usage_error("%s has %ld ticks, fewer than --duration %g s needs (%ld)",
+                         o->reference, rows, o->duration, ticks);
+        goto done;
     }
-    if (ticks < 1) return usage_error("--duration gives no tick");
+    if (ticks < 1) {
+        rc = usage_error("--duration gives no tick");
+        goto done;
+    }
+    /* the log holds the run plus the longest controlled stop */
+    capacity = ticks + (long)ceil(gf.limits.hold_time * gf.controller.rate_hz) + 2;
 
-    plant_model = &gf.model;
+    plant_model = gf.model;
     if (o->plant) {
         fb_error err;
         if (fb_load_plant_file(o->plant, &pf, &err) != FB_OK) {
-            free(table);
-            return usage_error("%s: %s [%s]", o->plant, err.message, fb_status_name(err.code));
+            rc = usage_error("%s: %s [%s]", o->plant, err.message, fb_status_name(err.code));
+            goto done;
         }
-        plant_model = &pf.model;
+        plant_model = pf.model;
     }
+    if (o->payload >= 0) plant_model.payload_mass = o->payload;
     reference_at(&ref, 0, 0.0, th_r, w_r, a_r);
     for (j = 0; j < 2; ++j) {
         theta0[j] = o->have_theta0 ? o->theta0[j] : th_r[j];
         if (o->have_omega0) omega0[j] = o->omega0[j];
     }
+    if ((rc = open_outputs(o, &out))) goto done;
 
     /* everything the loop writes is allocated and touched now */
     if (o->log) {
-        log = (double *)calloc((size_t)ticks * FB_LOG_COLUMNS, sizeof(double));
-        if (!log) return usage_error("cannot allocate the log for %ld ticks", ticks);
+        log = (double *)calloc((size_t)capacity * FB_LOG_COLUMNS, sizeof(double));
+        if (!log) {
+            rc = usage_error("cannot allocate the log for %ld ticks", capacity);
+            goto done;
+        }
     }
-    if (strcmp(o->backend, "sim") == 0) {
+    if (sim_backend) {
         if (o->truth) {
-            truth = (double *)calloc((size_t)ticks * 5, sizeof(double));
-            if (!truth) return usage_error("cannot allocate the truth log");
+            truth = (double *)calloc((size_t)capacity * 5, sizeof(double));
+            if (!truth) {
+                rc = usage_error("cannot allocate the truth log");
+                goto done;
+            }
         }
         sim.truth = truth;
-        sim.truth_capacity = truth ? ticks : 0;
-        sim.lose_encoder_at = o->lose_encoder_at;
-        fb_hw_sim_open(&hw, &sim, plant_model,
+        sim.truth_capacity = truth ? capacity : 0;
+        sim.faults = o->faults;
+        fb_hw_sim_open(&hw, &sim, &plant_model,
                        strcmp(o->integrator, "euler") == 0 ? FB_INTEGRATOR_EULER
                                                            : FB_INTEGRATOR_RK4,
                        o->substeps, theta0, omega0, gf.controller.rate_hz);
-    } else if (strcmp(o->backend, "epos2") == 0) {
+    } else {
         char msg[256];
-        if (o->truth) return usage_error("--truth needs the simulated robot (--backend sim)");
         if (fb_hw_epos2_open(&hw, o->device, msg, sizeof msg) != FB_HW_OK) {
             fprintf(stderr, "fivebar-rt: error: %s\n", msg);
-            free(table);
-            free(log);
-            return EXIT_HW;
+            rc = EXIT_HW;
+            goto done;
         }
-    } else {
-        return usage_error("--backend must be sim or epos2, got '%s'", o->backend);
     }
+    hw_open = 1;
 
     fb_controller_setup(&ctl, &gf);
-    {
-        double reading[2];
-        fb_hw_status st = hw.read_encoders(hw.ctx, reading);
-        if (st != FB_HW_OK) {
-            hw.close(hw.ctx);
-            return usage_error("no encoder reading at start-up");
-        }
-        fb_controller_init(&ctl, reading);
+    if (hw.read_encoders(hw.ctx, reading) != FB_HW_OK) {
+        rc = usage_error("no encoder reading at start-up");
+        goto done;
     }
-    if (strcmp(o->backend, "sim") == 0) {
+    fb_controller_init(&ctl, reading);
+    if ((rc = check_reference(o, &gf, &ref, ticks, ctl.state.theta_prev))) goto done;
+    if (sim_backend) {
         /* the start-up read is not a tick: the plant's record starts with the loop */
         sim.reads = 0;
         sim.truth_rows = 0;
@@ -802,42 +999,42 @@ static int cmd_run(const options *o)
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
 
+    inj.inner = &ref;
+    inj.jump_at = o->reference_jump_at;
+    inj.jump = o->reference_jump;
     memset(&cfg, 0, sizeof cfg);
     cfg.ticks = ticks;
+    cfg.log_capacity = capacity;
     cfg.fast = o->fast;
     cfg.realtime = o->realtime;
     cfg.priority = o->priority;
     cfg.log = log;
-    fb_loop_run(&cfg, &ctl, &hw, reference_at, &ref, &stats);
+    fb_loop_run(&cfg, &ctl, &hw, injected_reference_at, &inj, &stats);
     hw.close(hw.ctx);
+    hw_open = 0;
 
-    if (o->log) {
+    if (out.have_log) {
         char comment[1024];
         snprintf(comment, sizeof comment,
                  "# fivebar-rt run: gains %s, backend %s, reference %s, %g Hz\n"
                  "# theta: encoder reading; omega: velocity estimate; tau: applied torque\n",
                  o->gains, hw.name, o->reference, gf.controller.rate_hz);
-        rc = write_table(o->log, comment,
-                         "t,theta2,theta5,tau2,tau5,omega2,omega5,theta2_ref,theta5_ref,"
-                         "omega2_ref,omega5_ref,alpha2_ref,alpha5_ref",
-                         log, stats.ticks_run, FB_LOG_COLUMNS);
+        out.have_log = 0;
+        rc = write_table_to(&out.log, comment,
+                            "t,theta2,theta5,tau2,tau5,omega2,omega5,theta2_ref,theta5_ref,"
+                            "omega2_ref,omega5_ref,alpha2_ref,alpha5_ref",
+                            log, stats.ticks_run, FB_LOG_COLUMNS);
         if (rc) goto done;
     }
-    if (o->truth) {
-        rc = write_table(o->truth, "# fivebar-rt simulated robot: true state at each tick\n",
-                         "t,theta2,theta5,omega2,omega5", truth, sim.truth_rows, 5);
+    if (out.have_truth) {
+        out.have_truth = 0;
+        rc = write_table_to(&out.truth, "# fivebar-rt simulated robot: true state at each tick\n",
+                            "t,theta2,theta5,omega2,omega5", truth, sim.truth_rows, 5);
         if (rc) goto done;
     }
-    stats_path[0] = '\0';
-    if (o->stats) {
-        snprintf(stats_path, sizeof stats_path, "%s", o->stats);
-    } else if (o->log) {
-        const char *dot = strrchr(o->log, '.'), *slash = strrchr(o->log, '/');
-        size_t stem = (dot && (!slash || dot > slash)) ? (size_t)(dot - o->log) : strlen(o->log);
-        snprintf(stats_path, sizeof stats_path, "%.*s.json", (int)stem, o->log);
-    }
-    if (stats_path[0]) {
-        rc = write_stats_json(stats_path, o, &gf, &stats, hw.name);
+    if (out.have_stats) {
+        out.have_stats = 0;
+        rc = write_stats_json(&out.stats, o, &gf, &stats, hw.name);
         if (rc) goto done;
     }
 
@@ -859,13 +1056,21 @@ static int cmd_run(const options *o)
                (double)stats.jitter_max_abs / 1e3);
     printf("tick: median %.2f us, max %.2f us (read, reference, CTC, saturation, write)\n",
            fb_stats_tick_percentile(&stats, 0.5) / 1e3, (double)stats.tick_max / 1e3);
-    if (stats_path[0]) printf("statistics: %s\n", stats_path);
+    if (out.stats_path[0]) printf("statistics: %s\n", out.stats_path);
     if (stats.fault != FB_FAULT_NONE) {
-        fprintf(stderr, "fivebar-rt: safe state at tick %ld: %s (zero torque, fault latched)\n",
-                stats.fault_tick, fb_fault_name(stats.fault));
+        fprintf(stderr, "fivebar-rt: fault at tick %ld: %s (%s stop; zero torque from tick "
+                "%ld, fault latched)\n", stats.fault_tick, fb_fault_name(stats.fault),
+                FB_FAULT_CONTROLLED_STOP[stats.fault] && gf.limits.stop_mode == FB_STOP_HOLD
+                    ? "controlled" : "zero-torque", stats.stopped_tick);
         rc = EXIT_FAULT;
+    } else if (stats.interrupted) {
+        fprintf(stderr, "fivebar-rt: interrupted at tick %ld: controlled stop, zero torque "
+                "from tick %ld\n", stats.stop_tick, stats.stopped_tick);
+        rc = EXIT_INTERRUPTED;
     }
 done:
+    if (hw_open) hw.close(hw.ctx);
+    discard_outputs(&out);
     free(table);
     free(log);
     free(truth);

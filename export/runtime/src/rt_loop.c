@@ -124,30 +124,42 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
 {
     const double dt = ctl->dt;
     const int64_t period = (int64_t)llround(1e9 * dt);
+    const long capacity = cfg->log_capacity > cfg->ticks ? cfg->log_capacity : cfg->ticks;
     int64_t deadline, prev_wake = 0;
-    long k;
-    double zero[2] = {0.0, 0.0};
+    long k, late_run = 0;
+    double zero[2] = {0.0, 0.0}, last_read = 0.0;
+    double th_ref[2] = {0.0, 0.0}, w_ref[2] = {0.0, 0.0}, a_ref[2] = {0.0, 0.0};
+    int overran = 0;
 
     s->ticks_requested = cfg->ticks;
     s->latency_min = INT64_MAX;
     s->tick_min = INT64_MAX;
     s->fault = FB_FAULT_NONE;
     s->fault_tick = -1;
+    s->stop_tick = -1;
+    s->stopped_tick = -1;
     if (!cfg->fast && cfg->realtime) realtime_setup(cfg, s);
     prefault_stack();
 
     deadline = now_ns();
-    /* k: the tick on the reference's time base; row: ticks run (rows of the log) */
-    for (k = 0; k < cfg->ticks && !stop_requested; ++k) {
+    /* k: the tick on the reference's time base; row: ticks run (rows of the log). The loop
+     * runs the requested ticks, and past them only to finish a controlled stop. */
+    for (k = 0; s->ticks_run < capacity; ++k) {
         const long row = s->ticks_run;
-        double theta[2], th_ref[2], w_ref[2], a_ref[2];
+        double theta[2], read_at;
         double t = (double)k / ctl->config.rate_hz; /* as trajectories.ticks */
         fb_tick_output out;
         fb_hw_status st;
         fb_fault fault;
         int64_t t0, t1;
-        int j;
+        int j, stopping = fb_controller_stopping(ctl);
 
+        if (k >= cfg->ticks && !stopping) break;
+        if (stop_requested && !s->interrupted) {
+            s->interrupted = 1;
+            fb_controller_request_stop(ctl);
+            stopping = fb_controller_stopping(ctl);
+        }
         if (!cfg->fast) {
             int64_t wake, lat;
             sleep_until(deadline);
@@ -169,9 +181,33 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
 
         t0 = now_ns();
         st = hw->read_encoders(hw->ctx, theta);
-        if (!reference(reference_ctx, k, t, th_ref, w_ref, a_ref)) break;
-        fault = fb_controller_tick(ctl, theta, st == FB_HW_OK, th_ref, w_ref, a_ref, &out);
-        hw->write_torques(hw->ctx, out.tau_applied);
+        read_at = hw->read_time ? hw->read_time(hw->ctx) : (double)now_ns() * 1e-9;
+        {
+            /* the overrun watchdog: a read more than 1.5 periods after the last one on the
+             * world's clock, or on hardware a tick that ended past its deadline, is late;
+             * overrun_limit late ticks in a row fault (the simulated world waits for a late
+             * tick: only its own clock counts) */
+            double dt_read = row == 0 ? dt : read_at - last_read;
+            int late;
+            /* a read on time is one period: not the clock's rounding of it (1 ns) */
+            if (fabs(dt_read - dt) < 1e-9) dt_read = dt;
+            late = (row > 0 && dt_read > 1.5 * dt) || (overran && !hw->advance);
+            s->late_ticks += late;
+            late_run = late ? late_run + 1 : 0;
+            if (late_run >= ctl->limits.overrun_limit) fb_controller_fault(ctl, FB_FAULT_OVERRUN);
+            last_read = read_at;
+            if (!stopping && !reference(reference_ctx, k, t, th_ref, w_ref, a_ref)) break;
+            /* (while stopping the controller follows its own stop reference) */
+            fault = fb_controller_tick_dt(ctl, dt_read, theta, st == FB_HW_OK, th_ref, w_ref,
+                                          a_ref, &out);
+        }
+        if (hw->write_torques(hw->ctx, out.tau_applied) != FB_HW_OK) {
+            fb_controller_fault(ctl, FB_FAULT_TORQUE_WRITE);
+            if (ctl->fault == FB_FAULT_TORQUE_WRITE) ctl->fault_tick = ctl->tick - 1; /* this tick's */
+            fault = ctl->fault;
+            memset(out.tau_applied, 0, sizeof out.tau_applied);
+            hw->write_torques(hw->ctx, zero); /* try to leave the drives at zero */
+        }
         t1 = now_ns();
 
         if (t1 - t0 < s->tick_min) s->tick_min = t1 - t0;
@@ -180,6 +216,8 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
         record_hist(s->tick_hist, FB_TICK_BINS, t1 - t0, 10);
         s->ticks_run = row + 1;
 
+        if (fb_controller_stopping(ctl)) /* log the reference the stop followed */
+            fb_controller_stop_reference(ctl, th_ref, w_ref, a_ref);
         if (cfg->log) {
             double *r = cfg->log + (size_t)row * FB_LOG_COLUMNS;
             r[0] = t;
@@ -196,25 +234,34 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
             r[11] = a_ref[0];
             r[12] = a_ref[1];
         }
-        if (fault != FB_FAULT_NONE) {
+        if (fault != FB_FAULT_NONE && s->fault == FB_FAULT_NONE) {
             s->fault = fault;
             s->fault_tick = ctl->fault_tick;
+        }
+        if (ctl->monitor.stop_tick >= 0) s->stop_tick = ctl->monitor.stop_tick;
+        if (fb_controller_stopped(ctl)) {
+            s->stopped_tick = row;
             break;
         }
-        for (j = 0; j < 2; ++j) {
-            double e = fabs(th_ref[j] - out.theta_m[j]);
-            if (e > s->max_error[j]) s->max_error[j] = e;
-            s->sse[j] += e * e;
-            if (out.tau_cmd[j] != out.tau_sat[j]) s->saturated_ticks[j]++;
-            if (fabs(out.tau_applied[j]) > s->max_tau[j]) s->max_tau[j] = fabs(out.tau_applied[j]);
+        if (!stopping && fault == FB_FAULT_NONE) {
+            for (j = 0; j < 2; ++j) {
+                double e = fabs(th_ref[j] - out.theta_m[j]);
+                if (e > s->max_error[j]) s->max_error[j] = e;
+                s->sse[j] += e * e;
+                if (out.tau_cmd[j] != out.tau_sat[j]) s->saturated_ticks[j]++;
+            }
         }
+        for (j = 0; j < 2; ++j)
+            if (fabs(out.tau_applied[j]) > s->max_tau[j]) s->max_tau[j] = fabs(out.tau_applied[j]);
         if (hw->advance) hw->advance(hw->ctx, dt);
 
         deadline += period;
+        overran = 0;
         if (!cfg->fast) {
             int64_t now = now_ns();
             if (now > deadline) {
                 s->overruns++;
+                overran = 1;
                 while (deadline < now) {
                     deadline += period;
                     s->missed_deadlines++;

@@ -155,5 +155,56 @@ int main(int argc, char **argv)
             CHECK(f == FB_FAULT_SINGULARITY && out.tau_applied[0] == 0, "near singularity: %s", fb_fault_name(f));
         }
     }
+
+    /* a late tick: the velocity divides by the measured time since the last read */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        double th2[2] = {th[0] + 2e-3, th[1] - 4e-3}, thm0[2], thm2[2];
+        fb_controller_init(&c, th);
+        fb_controller_tick_dt(&c, 2.0 * c.dt, th2, 1, th2, zero, zero, &out);
+        fb_quantize(m, th, thm0);
+        fb_quantize(m, th2, thm2);
+        for (j = 0; j < 2; ++j)
+            CHECK_CLOSE(out.omega[j], (thm2[j] - thm0[j]) / (2.0 * c.dt), 1e-12,
+                        "velocity over two periods");
+    }
+
+    /* a held reading under full torque: stuck_encoder after stuck_encoder_time, zero torque */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        double w_ref[2] = {5.0, 0.0}; /* kv (5 rad/s) saturates; no position error */
+        long k, n = (long)ceil(c.limits.stuck_encoder_time / c.dt);
+        fb_fault f = FB_FAULT_NONE;
+        fb_controller_init(&c, th);
+        for (k = 0; k <= n + 1 && f == FB_FAULT_NONE; ++k)
+            f = fb_controller_tick(&c, th, 1, th, w_ref, zero, &out);
+        CHECK(f == FB_FAULT_STUCK_ENCODER, "stuck encoder: %s", fb_fault_name(f));
+        CHECK(c.fault_tick >= n - 1 && c.fault_tick <= n + 1, "after the window: %ld", c.fault_tick);
+        CHECK(out.tau_applied[0] == 0 && out.tau_applied[1] == 0 && fb_controller_stopped(&c),
+              "zero torque");
+    }
+
+    /* tracking error: the controlled stop holds, then zero torque after hold_time */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        double ref[2] = {th[0] + 2.0 * c.limits.tracking_error_limit[0], th[1]};
+        long k, hold = (long)llround(c.limits.hold_time / c.dt);
+        fb_fault f;
+        c.limits.stuck_encoder_time = 1.0; /* a reading held still is the point here */
+        c.limits.saturation_time_limit = 1.0;
+        fb_controller_init(&c, th);
+        f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        CHECK(f == FB_FAULT_TRACKING_ERROR && fb_controller_stopping(&c), "tracking: %s",
+              fb_fault_name(f));
+        for (k = 0; k < hold - 1; ++k) f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        CHECK(fb_controller_stopping(&c) && !fb_controller_stopped(&c), "holding");
+        CHECK(fabs(out.tau_applied[0]) > 0, "holds against gravity: %g", out.tau_applied[0]);
+        f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+        CHECK(fb_controller_stopped(&c) && out.tau_applied[0] == 0 && out.tau_applied[1] == 0,
+              "zero torque after the hold");
+        CHECK(f == FB_FAULT_TRACKING_ERROR, "still latched: %s", fb_fault_name(f));
+        CHECK(strcmp(fb_fault_name(FB_FAULT_STUCK_ENCODER), "stuck_encoder") == 0, "names");
+    }
     return check_report("test_control");
 }

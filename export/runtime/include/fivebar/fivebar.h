@@ -119,6 +119,19 @@ typedef struct {
 
 const char *fb_fault_name(fb_fault f);
 
+/* The monitors' memory and the controlled stop (limits.stop_mode = FB_STOP_HOLD): from the
+ * measured angle and velocity at its start, each joint decelerates at
+ * limits.stop_deceleration to rest and the controller (CTC: gravity and the model's dynamics
+ * compensated) holds it there for limits.hold_time, then the torque goes to zero. */
+typedef struct {
+    long saturated_ticks[2];      /* consecutive ticks the joint's torque was saturated */
+    double saturation_theta[2];   /* encoder reading when that run of saturation began */
+    int stopping;                 /* 1 while the controlled stop runs */
+    int stopped;                  /* 1 once the stop has ended (zero torque from then on) */
+    long stop_tick;               /* tick the stop began, -1: none */
+    double stop_theta[2], stop_omega[2];
+} fb_monitor_state;
+
 typedef struct {
     fb_model model;
     fb_gains gains;
@@ -127,6 +140,7 @@ typedef struct {
     double dt;          /* 1 / rate_hz */
     double filter_a;    /* exp(-2 pi fc dt), 0 without filter */
     fb_controller_state state;
+    fb_monitor_state monitor;
     fb_fault fault;     /* latched until fb_controller_init */
     long fault_tick;
     long tick;
@@ -145,17 +159,35 @@ void fb_controller_setup(fb_controller *ctl, const fb_gain_file *gf);
 /* Power-on state (control.init_controller): encoder read at theta_reading, zero velocity
  * estimate, integral and torques; clears a latched fault. */
 void fb_controller_init(fb_controller *ctl, const double theta_reading[2]);
-/* controller_step of control.py from an encoder reading theta_m (already quantised):
- * pure, no safety checks. */
+/* controller_step of control.py from an encoder reading theta_m (already quantised) with the
+ * nominal dt: pure, no safety checks. */
 void fb_controller_step(const fb_controller *ctl, fb_controller_state *state,
                         const double theta_m[2], const double th_ref[2], const double w_ref[2],
                         const double a_ref[2], fb_tick_output *out);
-/* One control tick of the runtime: measure (quantise), safety checks, controller_step.
- * encoder_ok = 0 reports a lost encoder. On a fault (or one latched before) the output torque
- * is zero and stays zero until fb_controller_init. Returns the (latched) fault. */
+/* One control tick of the runtime: measure (quantise), the monitors, controller_step; dt_read
+ * [s] is the measured time since the previous encoder read (the velocity estimate and the
+ * integral use it, so a late tick does not inflate the velocity). encoder_ok = 0 reports a lost
+ * encoder. A fault latches (until fb_controller_init): a "zero" fault of FB_FAULT_CONTROLLED_STOP
+ * zeroes the torque at once; a "controlled" one starts the controlled stop of limits.stop_mode
+ * (fb_controller_stopped() tells when it is over). Returns the latched fault. */
+fb_fault fb_controller_tick_dt(fb_controller *ctl, double dt_read, const double theta_reading[2],
+                               int encoder_ok, const double th_ref[2], const double w_ref[2],
+                               const double a_ref[2], fb_tick_output *out);
+/* fb_controller_tick_dt with the nominal dt. */
 fb_fault fb_controller_tick(fb_controller *ctl, const double theta_reading[2], int encoder_ok,
                             const double th_ref[2], const double w_ref[2],
                             const double a_ref[2], fb_tick_output *out);
+/* Latch a fault found outside the tick (overrun watchdog, failed torque write). */
+void fb_controller_fault(fb_controller *ctl, fb_fault fault);
+/* Begin the controlled stop without a fault (an operator's stop, SIGINT). */
+void fb_controller_request_stop(fb_controller *ctl);
+/* 1 when the torque is zero for good: a zero-stop fault, or the controlled stop over. */
+int fb_controller_stopped(const fb_controller *ctl);
+/* 1 while the controlled stop runs. */
+int fb_controller_stopping(const fb_controller *ctl);
+/* The reference the last tick of the controlled stop followed. */
+void fb_controller_stop_reference(const fb_controller *ctl, double th[2], double w[2],
+                                  double a[2]);
 
 /* ---- Simulated plant (fivebar_jax.plants.analytic.AnalyticPlant) ---- */
 typedef enum { FB_INTEGRATOR_RK4 = 0, FB_INTEGRATOR_EULER = 1 } fb_integrator;

@@ -32,8 +32,13 @@ typedef struct {
     void *ctx;
     /* Both joint angles [rad at the joint]. */
     fb_hw_status (*read_encoders)(void *ctx, double theta[2]);
-    /* Both joint torques [N m at the joint], held until the next write. */
+    /* Both joint torques [N m at the joint], held until the next write; anything but FB_HW_OK
+     * latches the torque_write fault. */
     fb_hw_status (*write_torques)(void *ctx, const double tau[2]);
+    /* Time [s] of the last encoder read on the world's clock; NULL on hardware, where the loop
+     * reads CLOCK_MONOTONIC right after read_encoders. The velocity estimate divides by the
+     * difference of two reads. */
+    double (*read_time)(void *ctx);
     /* Simulated robot only: let the world move by dt under the held torque; NULL on hardware,
      * where time passes by itself. Called after the tick, outside its timing. */
     void (*advance)(void *ctx, double dt);
@@ -42,11 +47,26 @@ typedef struct {
 } fb_hw;
 
 /* ---- back end 1: the simulated robot (fb_plant integrated in C) ---- */
+/* Faults the simulated robot can be told to have (tests of the monitors); -1: never. Ticks
+ * count the loop's encoder reads from 0. */
+typedef struct {
+    long lose_encoder_at;     /* the read reports a lost encoder */
+    long block_at;            /* from this tick the robot is blocked: it no longer moves */
+    long freeze_encoder_at;   /* from this tick the encoder repeats its last reading */
+    long miss_deadlines_at;   /* from this tick, miss_deadlines ticks come one period late */
+    long miss_deadlines;      /*   (the world moves on for two periods under the held torque) */
+    long fail_torque_write_at; /* this write (and every later one) fails */
+} fb_sim_faults;
+
 typedef struct {
     fb_plant plant;
     double tau[2];
     long reads;
-    long lose_encoder_at; /* fault injection for tests: report a lost encoder at this read; -1 */
+    long periods;         /* control periods the world has moved */
+    double time;          /* [s] the world's clock: periods / rate_hz */
+    double read_at;       /* [s] time of the last read */
+    double frozen[2];     /* the frozen encoder's reading */
+    fb_sim_faults faults;
     double *truth;        /* optional (capacity x 5): t, theta2, theta5, omega2, omega5 per read */
     long truth_capacity;
     long truth_rows;
@@ -71,6 +91,7 @@ typedef int (*fb_reference_fn)(void *ctx, long k, double t, double th[2], double
 
 typedef struct {
     long ticks;
+    long log_capacity; /* rows of log: ticks plus the longest controlled stop */
     int fast;     /* run without sleeping (tests): no deadlines, no real-time setup */
     int realtime; /* try SCHED_FIFO + mlockall (ignored when fast) */
     int priority; /* SCHED_FIFO priority, 49 as on the paper's PC-104 */
@@ -100,13 +121,18 @@ typedef struct {
     /* control outcome */
     fb_fault fault;
     long fault_tick;
+    long stop_tick;      /* tick the controlled stop began, -1: none */
+    long stopped_tick;   /* tick from which the torque was zero for good, -1: never */
+    int interrupted;     /* 1 when fb_loop_request_stop (SIGINT, SIGTERM) ended the run */
+    long late_ticks;     /* reads that came more than 1.5 periods after the previous one */
     double max_error[2]; /* |theta_ref - theta_m| */
     double sse[2];
     long saturated_ticks[2];
     double max_tau[2]; /* |tau_applied| */
 } fb_loop_stats;
 
-/* Request a stop from a signal handler (the loop ends at the next tick, torque zero). */
+/* Request a stop from a signal handler: the controlled stop of limits.stop_mode, then the loop
+ * ends (torque zero). */
 void fb_loop_request_stop(void);
 
 /* Run the loop; stats must be zeroed storage (it is large: keep it static or on the heap). */
