@@ -556,34 +556,75 @@ def test_ctest_clean_under_address_and_undefined_sanitizers(sanitized_build, gai
     assert np.all(np.isfinite(out))
 
 
-def test_fuzz_the_loader_for_20_seconds(sanitized_build, tmp_path_factory, record_property):
-    """libFuzzer (clang) when available, else the random-mutation driver; both under ASan +
-    UBSan, seeded with the corpus. Any crash, sanitizer report or broken invariant fails."""
-    seeds = tmp_path_factory.mktemp("fuzz-corpus")
+def test_random_mutation_smoke_of_the_loader(sanitized_build, tmp_path_factory):
+    """Not fuzzing (no coverage feedback): the self-contained random-mutation driver under
+    ASan + UBSan for 10 s, seeded with the corpus, so that a build without clang still runs
+    the loader on many malformed inputs. The fuzz tests below are the libFuzzer runs."""
+    seeds = tmp_path_factory.mktemp("smoke-corpus")
     for f in CORPUS.glob("*.toml"):
         shutil.copy(f, seeds)
-    cmd = None
-    if shutil.which("clang"):
+    proc = subprocess.run([str(sanitized_build / "fuzz_loader_random"), "-seconds=10",
+                           str(seeds)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert int(re.search(r"Done (\d+) runs", proc.stdout).group(1)) > 1000
+
+
+@pytest.fixture(scope="module")
+def libfuzzer_build(tmp_path_factory):
+    """The libFuzzer targets (clang + its runtime, libclang-rt-*-dev on Debian). Without them
+    the fuzz tests do not pass silently: they fail when FIVEBAR_REQUIRE_LIBFUZZER=1 (.ci/run
+    sets it), else they are skipped with a warning that says the real fuzzer did not run."""
+    import os
+    import warnings
+
+    why = None
+    if not shutil.which("clang"):
+        why = "clang not found"
+    else:
         d = tmp_path_factory.mktemp("rt-fuzz")
         try:
             runner.build_runtime(d, fuzz=True, compiler="clang")
-            # libFuzzer's RSS limit reads getrusage's peak RSS, which on Linux starts at this
-            # (pytest, JAX) process's peak when spawned from it: a per-malloc limit instead
-            cmd = [str(d / "fuzz_loader"), "-max_total_time=20", "-max_len=70000",
-                   "-rss_limit_mb=0", "-malloc_limit_mb=512", f"-artifact_prefix={d}/",
-                   f"-dict={SRC / 'fuzz' / 'gainfile.dict'}", "-print_final_stats=1", str(seeds)]
-            engine = "libFuzzer"
-        except runner.RuntimeBuildError as exc:  # clang without its runtime (libclang-rt-*-dev)
-            print(f"\nno libFuzzer build ({str(exc).splitlines()[0]}); random driver instead")
-    if cmd is None:
-        cmd = [str(sanitized_build / "fuzz_loader_random"), "-seconds=20", str(seeds)]
-        engine = "random-mutation driver"
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            return d
+        except runner.RuntimeBuildError as exc:
+            why = f"the libFuzzer build failed ({str(exc).splitlines()[0]})"
+    message = (f"THE REAL FUZZER DID NOT RUN: {why}; install clang and libclang-rt-14-dev "
+               "(.ci/run does)")
+    if os.environ.get("FIVEBAR_REQUIRE_LIBFUZZER") == "1":
+        pytest.fail(message)
+    warnings.warn(message)
+    pytest.skip(message)
+
+
+def _libfuzzer(build_dir, target, seeds, seconds, record_property, extra=()):
+    # libFuzzer's RSS limit reads getrusage's peak RSS, which on Linux starts at this (pytest,
+    # JAX) process's peak when spawned from it: a per-malloc limit instead
+    cmd = [str(build_dir / target), f"-max_total_time={seconds}", "-max_len=70000",
+           "-rss_limit_mb=0", "-malloc_limit_mb=512", f"-artifact_prefix={build_dir}/",
+           "-print_final_stats=1", *extra, str(seeds)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 120)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     runs = int(re.search(r"Done (\d+) runs", proc.stdout + proc.stderr).group(1))
     assert runs > 10_000
-    record_property("fuzz_executions", runs)
-    print(f"\nfuzzed the loader with {engine}: {runs} executions in 20 s, no crash")
+    record_property(f"{target}_executions", runs)
+    print(f"\nlibFuzzer {target}: {runs} executions in {seconds} s, no crash")
+
+
+def test_fuzz_the_loader_with_libfuzzer(libfuzzer_build, tmp_path_factory, record_property):
+    """libFuzzer + ASan + UBSan on fb_parse_gain_file / fb_parse_plant_file for 30 s, seeded
+    with the corpus, with the dictionary generated from the spec."""
+    seeds = tmp_path_factory.mktemp("fuzz-corpus")
+    for f in CORPUS.glob("*.toml"):
+        shutil.copy(f, seeds)
+    _libfuzzer(libfuzzer_build, "fuzz_loader", seeds, 30, record_property,
+               [f"-dict={SRC / 'fuzz' / 'gainfile.dict'}"])
+
+
+def test_fuzz_eval_csv_with_libfuzzer(libfuzzer_build, tmp_path_factory, record_property):
+    """libFuzzer + ASan + UBSan on eval's CSV rows and the torque they give, 30 s."""
+    seeds = tmp_path_factory.mktemp("fuzz-eval")
+    for f in (SRC / "fuzz" / "seeds_eval").iterdir():
+        shutil.copy(f, seeds)
+    _libfuzzer(libfuzzer_build, "fuzz_eval_csv", seeds, 30, record_property)
 
 
 # ---- the runtime's monitors, each with its fault injected in the simulated robot ------------

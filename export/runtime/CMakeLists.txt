@@ -34,7 +34,7 @@ endif()
 # ---- the controller library: no allocation and no I/O outside the loader ----
 add_library(fivebar STATIC
   src/kinematics.c src/dynamics.c src/control.c src/plant.c src/trajectory.c
-  src/gainfile.c src/sha256.c src/generated_schema.c)
+  src/gainfile.c src/sha256.c src/generated_schema.c src/csv.c)
 target_include_directories(fivebar PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(fivebar PUBLIC m)
 
@@ -56,11 +56,21 @@ if(FIVEBAR_FUZZ)
   if(NOT CMAKE_C_COMPILER_ID MATCHES "Clang")
     message(FATAL_ERROR "FIVEBAR_FUZZ needs clang (cmake -DCMAKE_C_COMPILER=clang)")
   endif()
-  add_executable(fuzz_loader fuzz/fuzz_loader.c)
-  target_compile_options(fuzz_loader PRIVATE -fsanitize=fuzzer,address,undefined -g)
-  target_link_options(fuzz_loader PRIVATE -fsanitize=fuzzer,address,undefined)
-  target_link_libraries(fuzz_loader PRIVATE fivebar)
+  foreach(target fuzz_loader fuzz_eval_csv)
+    add_executable(${target} fuzz/${target}.c)
+    target_compile_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined -g)
+    target_link_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined)
+    target_link_libraries(${target} PRIVATE fivebar)
+    target_compile_definitions(${target} PRIVATE
+      FB_FUZZ_GAINS="${CMAKE_CURRENT_SOURCE_DIR}/tests/data/valid_gains.toml")
+  endforeach()
 endif()
+# replay: the eval-CSV target over its seeds (a regression check of the entry point, no
+# mutation: the fuzzing itself needs FIVEBAR_FUZZ)
+add_executable(fuzz_eval_csv_replay fuzz/fuzz_eval_csv.c fuzz/replay_driver.c)
+target_link_libraries(fuzz_eval_csv_replay PRIVATE fivebar)
+target_compile_definitions(fuzz_eval_csv_replay PRIVATE
+  FB_FUZZ_GAINS="${CMAKE_CURRENT_SOURCE_DIR}/tests/data/valid_gains.toml")
 
 # ---- tests ----
 enable_testing()
@@ -106,6 +116,8 @@ add_test(NAME rt_check_robot
   COMMAND fivebar-rt check --gains ${TDATA}/valid_gains.toml --robot ${TDATA}/valid_robot.toml)
 add_test(NAME fuzz_loader_random_smoke
   COMMAND fuzz_loader_random -seconds=2 ${CORPUS})
+add_test(NAME fuzz_eval_csv_replay_seeds
+  COMMAND fuzz_eval_csv_replay ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/seeds_eval)
 
 install(TARGETS fivebar-rt RUNTIME DESTINATION bin)
 install(TARGETS fivebar fivebar_rtloop ARCHIVE DESTINATION lib)

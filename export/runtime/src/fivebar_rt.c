@@ -326,33 +326,20 @@ static int read_row(FILE *in, double *x, int n, char **line, size_t *cap, long *
 {
     ssize_t len;
     while ((len = getline(line, cap, in)) >= 0) {
-        char *p, *end;
-        int i;
+        int column;
         (*lineno)++;
         while (len > 0 && ((*line)[len - 1] == '\n' || (*line)[len - 1] == '\r'))
             (*line)[--len] = '\0';
         if (len == 0 || (*line)[0] == '#') continue;
-        p = *line;
-        for (i = 0; i < n; ++i) {
-            x[i] = strtod(p, &end);
-            if (end == p) {
-                usage_error("line %ld: column %d is not a number", *lineno, i + 1);
-                return -1;
-            }
-            if (!isfinite(x[i])) {
-                usage_error("line %ld: column %d is NaN or inf (or overflows)", *lineno, i + 1);
-                return -1;
-            }
-            p = end;
-            if (i + 1 < n) {
-                if (*p != ',') {
-                    usage_error("line %ld: expected %d comma-separated numbers", *lineno, n);
-                    return -1;
-                }
-                p++;
-            }
-        }
-        if (*p != '\0') {
+        switch (fb_parse_csv_row(*line, x, n, &column)) {
+        case FB_CSV_OK: return 1;
+        case FB_CSV_NOT_A_NUMBER:
+            usage_error("line %ld: column %d is not a number", *lineno, column);
+            return -1;
+        case FB_CSV_NONFINITE:
+            usage_error("line %ld: column %d is NaN or inf (or overflows)", *lineno, column);
+            return -1;
+        case FB_CSV_WRONG_COUNT:
             usage_error("line %ld: expected %d comma-separated numbers", *lineno, n);
             return -1;
         }

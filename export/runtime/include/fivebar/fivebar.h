@@ -65,6 +65,16 @@ void fb_model_sha256(const fb_model *m, char hex[65]);
 int fb_joint_sampled_data_stable(double kp, double kv, double ki, double dt, double filter_a,
                                  int delay_ticks, double radius);
 
+/* ---- CSV rows (fivebar-rt eval, step, model, run --reference) ---- */
+typedef enum {
+    FB_CSV_OK = 0,
+    FB_CSV_NOT_A_NUMBER = 1, /* column *column is not a number */
+    FB_CSV_NONFINITE = 2,    /* column *column is NaN, inf or overflows */
+    FB_CSV_WRONG_COUNT = 3   /* not exactly n comma-separated numbers */
+} fb_csv_status;
+/* Parse a NUL-terminated line (no newline) of exactly n finite numbers into x. */
+fb_csv_status fb_parse_csv_row(const char *line, double *x, int n, int *column);
+
 /* ---- SHA-256 (FIPS 180-4), used for the gain file's checksum ---- */
 void fb_sha256(const void *data, size_t length, unsigned char digest[32]);
 void fb_sha256_hex(const void *data, size_t length, char hex[65]);
