@@ -5,6 +5,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import pathlib
 import re
 import tomllib
 
@@ -320,3 +321,112 @@ def test_validate_params_reads_the_physical_ranges_of_the_spec(field, value):
 
     with pytest.raises(ParamsError, match="outside the physical range"):
         validate_params(_params().replace(**{field: jnp.array(value)}))
+
+
+# ---- the C runtime's comments name Python that exists ----------------------------------------
+
+_C_COMMENT = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)
+_DOTTED = re.compile(r"(?<![\w./-])([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+)(?![\w/(-])")
+_PY_PATH = re.compile(r"(?<![\w./-])((?:[A-Za-z_]\w*/)*[A-Za-z_]\w*\.py)\b")
+_NOT_PYTHON = {"c", "h", "toml", "json", "csv", "py", "md", "dict", "txt", "yaml", "a", "so"}
+_PACKAGE_DIRS = {"fivebar_jax": "fivebar_jax", "fivebar_jax.export": "export",
+                 "fivebar_jax.identification": "identification"}
+
+
+def _c_comment_references():
+    """{reference: [files]} of dotted names and .py paths in the comments of export/runtime."""
+    out = {}
+    for path in sorted(pathlib.Path(RUNTIME).rglob("*")):
+        rel = path.relative_to(RUNTIME)
+        if path.suffix not in (".c", ".h") or rel.parts[0].startswith("build"):
+            continue
+        for comment in _C_COMMENT.findall(path.read_text()):
+            for ref in _DOTTED.findall(comment) + _PY_PATH.findall(comment):
+                if all(len(part) == 1 for part in ref.split(".")):
+                    continue  # e.g., i.e.
+                if ref.endswith(".py") or ref.rsplit(".", 1)[-1] not in _NOT_PYTHON:
+                    out.setdefault(ref, []).append(str(rel))
+    return out
+
+
+def _package_modules():
+    """Every module name of the package, from the files (nothing imported)."""
+    root = pathlib.Path(RUNTIME).parents[1]
+    names = []
+    for package, folder in _PACKAGE_DIRS.items():
+        for f in (root / folder).rglob("*.py"):
+            parts = list(f.relative_to(root / folder).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            if "runtime" in parts or "tests" in parts:
+                continue
+            names.append(".".join([package, *parts]))
+    return sorted(set(names))
+
+
+def _resolves(ref: str, modules) -> bool:
+    import importlib
+
+    from fivebar_jax.spec import layout
+
+    parts = ref.split(".")
+    keys = {(s.name, k.name) for lay in layout.LAYOUTS for s in lay.sections for k in s.keys}
+    if len(parts) == 2 and tuple(parts) in keys:
+        return True  # a gain-file key, section.key
+    outside = {"jnp": "jax.numpy", "np": "numpy", "math": "math"}
+    candidates = []
+    if parts[0] in outside:
+        candidates.append((importlib.import_module(outside[parts[0]]), parts[1:]))
+    for n in range(len(parts), 0, -1):  # a module path: fivebar_jax.x.y or x.y inside it
+        head = ".".join(parts[:n])
+        for name in modules:
+            if name == head or name.endswith("." + head):
+                candidates.append((importlib.import_module(name), parts[n:]))
+    for name in modules:  # a class: ControllerConfig.filter_coefficient
+        mod = importlib.import_module(name) if f"class {parts[0]}" in _source(name) else None
+        if mod is not None:
+            candidates.append((mod, parts))
+    for obj, rest in candidates:
+        try:
+            for attr in rest:
+                obj = getattr(obj, attr)
+            return True
+        except AttributeError:
+            continue
+    return False
+
+
+def _source(module: str) -> str:
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    return open(spec.origin).read() if spec and spec.origin else ""
+
+
+def test_c_comments_name_python_that_exists():
+    """Issue 20: the C runtime cited closed_form.rotate and closed_form.add, which no longer
+    exist. Every dotted name in its comments is a gain-file key (section.key) or resolves to an
+    object of fivebar_jax (module.function, Class.attribute, numpy/jax.numpy/math), and every
+    .py path names a file of the package."""
+    refs = _c_comment_references()
+    modules = _package_modules()
+    assert len(refs) > 30 and "closed_form.solve2" in refs
+    root = pathlib.Path(RUNTIME).parents[1]
+    files = [str(p.relative_to(root)) for p in root.rglob("*.py")]
+    broken = {}
+    for ref, where in refs.items():
+        if ref.endswith(".py"):
+            ok = any(f == ref or f.endswith("/" + ref) for f in files)
+        else:
+            ok = _resolves(ref, modules)
+        if not ok:
+            broken[ref] = sorted(set(where))
+    assert not broken, f"comments naming Python that does not exist: {broken}"
+
+
+def test_the_cross_reference_check_catches_a_stale_name():
+    modules = _package_modules()
+    assert not _resolves("closed_form.rotate", modules)
+    assert not _resolves("control.no_such_function", modules)
+    assert _resolves("closed_form.solve2", modules) and _resolves("limits.stop_mode", modules)
+    assert _resolves("ControllerConfig.filter_coefficient", modules)

@@ -1,5 +1,7 @@
-/* Dynamics of the five-bar in q = (theta2, theta5): fivebar_jax/closed_form.dynamics_terms and
- * actuators.friction_torque, operation for operation.
+/* Dynamics of the five-bar in q = (theta2, theta5): the model of closed_form.dynamics_terms and
+ * actuators.friction_torque, computed another way (per-body velocity Jacobians below, not the
+ * lumped coefficients of closed_form.lumped_dynamics); tests/test_export_runtime.py holds the
+ * two to 1e-12.
  *
  *   tau = M(q) alpha + C(q, w) w + g(q) + tau_friction(w),  M includes the armature.
  *
@@ -21,7 +23,7 @@ typedef struct {
 
 static double dot2(const double a[2], const double b[2]) { return a[0] * b[0] + a[1] * b[1]; }
 
-/* closed_form.rotate: a rotated by the angle with cosine c and sine s */
+/* a rotated by the angle with cosine c and sine s */
 static void rotate(const double a[2], double c, double s, double out[2])
 {
     out[0] = a[0] * c - a[1] * s;
@@ -34,7 +36,7 @@ static void perp(const double a[2], double out[2])
     out[1] = a[0];
 }
 
-/* add(scale(k1, v1), scale(k2, v2)[, scale(k3, v3)]) as closed_form.add: 0 + x + y (+ z) */
+/* k1 v1 + k2 v2 (+ k3 v3) */
 static void comb2(double k1, const double v1[2], double k2, const double v2[2], double out[2])
 {
     int i;

@@ -494,7 +494,7 @@ static fb_status parse(const fb_file_format *fmt, const char *text, size_t lengt
     return FB_OK;
 }
 
-/* ---- the meaning: the rules of fivebar_jax/spec/layout.py (FB_*_FORMAT.rules, in order) ---- */
+/* ---- the meaning: the rules of fivebar_jax/spec/layout.py, in the order of each format ---- */
 
 typedef struct {
     const char *base;        /* the file struct the format's offsets point into */

@@ -1,7 +1,7 @@
-/* Kinematics of the five-bar: fivebar_jax/kinematics.py and closed_form.py, operation for
- * operation. Loop closure B + L2 e2 + L3 e3 = P = A + L5 e5 + L4 e4, A = (0, 0), B = (L1, 0),
- * e_k = (cos theta_k, sin theta_k); sin(t_i - t_j) = cross(e_j, e_i), cos(t_i - t_j) =
- * dot(e_j, e_i). */
+/* Kinematics of the five-bar: fivebar_jax/kinematics.py and closed_form.py (held to them to
+ * 1e-12 by tests/test_export_runtime.py). Loop closure B + L2 e2 + L3 e3 = P = A + L5 e5 +
+ * L4 e4, A = (0, 0), B = (L1, 0), e_k = (cos theta_k, sin theta_k); sin(t_i - t_j) =
+ * cross(e_j, e_i), cos(t_i - t_j) = dot(e_j, e_i). */
 #include <math.h>
 
 #include "fivebar/fivebar.h"

@@ -1,10 +1,12 @@
 /*
  * fivebar: C99 runtime of the five-bar (2-RR) computed-torque controller.
  *
- * The same math as the JAX package fivebar_jax (closed_form.py, kinematics.py, dynamics.py,
- * actuators.py, control.py, plants/analytic.py, trajectories.circle), operation for operation,
- * so that the parity tests can hold the two to 1e-12. SI units throughout; per-joint arrays are ordered
- * (joint 2, joint 5) = (theta2, theta5); per-link arrays (link 2, link 3, link 4, link 5).
+ * The same model as the JAX package fivebar_jax (closed_form.py, kinematics.py, dynamics.py,
+ * actuators.py, control.py, plants/analytic.py, trajectories.circle): the controller, plant and
+ * circle operation for operation, the dynamics by another formulation (src/dynamics.c); the
+ * parity tests (tests/test_export_runtime.py) hold the two to 1e-12. Each name of a Python
+ * function in these comments resolves in the package (tests/test_export_gainfile.py checks).
+ * SI units throughout; per-joint arrays are ordered (joint 2, joint 5) = (theta2, theta5); per-link arrays (link 2, link 3, link 4, link 5).
  *
  * Nothing in this header allocates or does I/O except the gain-file loader
  * (fb_load_gain_file), which runs before the control loop starts.
