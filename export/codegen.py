@@ -7,7 +7,8 @@ tables of fivebar_jax.spec.
 
 Written (relative to export/runtime/): include/fivebar/generated_schema.h (status and fault
 enums, the file structs, rating and limits as data), src/generated_schema.c (key tables,
-file formats, names), fuzz/gainfile.dict, tests/data/*.toml and tests/corpus/ (from
+file formats, names), fuzz/gainfile.dict, the tables of README.md between its
+``<!-- generated: NAME -->`` markers, tests/data/*.toml and tests/corpus/ (from
 tests/make_corpus.py, whose cases come from the same tables).
 """
 
@@ -17,6 +18,7 @@ import argparse
 import importlib.util
 import os
 import pathlib
+import re
 import sys
 
 from fivebar_jax.spec import errors, layout, limits, ranges
@@ -260,6 +262,34 @@ def render_dict() -> str:
     return "\n".join(out) + "\n"
 
 
+README = "README.md"
+_REGION = re.compile(r"(<!-- generated: (\w+) -->\n).*?(<!-- end generated -->)", re.S)
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def render_readme_tables() -> dict[str, str]:
+    """The README's generated regions: name -> markdown."""
+    status = ["| code | name | refusal |", "| --- | --- | --- |"]
+    status += [f"| {s.number} | `{s.name}` | {_md(s.meaning)} |" for s in errors.STATUS]
+    faults = ["| fault | stop | when |", "| --- | --- | --- |"]
+    faults += [f"| `{f.name}` | {f.stop} | {_md(f.meaning)} |" for f in errors.FAULTS[1:]]
+    faults += ["", "| limit | unit | range | safe default |", "| --- | --- | --- | --- |"]
+    faults += [f"| `limits.{lim.name}` | {lim.unit} | {lim.range.describe()} | {lim.default} |"
+               for lim in limits.RUNTIME_LIMITS]
+    note = ("_Generated from fivebar_jax/spec/errors.py and limits.py by "
+            "`python -m fivebar_jax.export.codegen`._")
+    return {"status": "\n".join(status + ["", note]), "faults": "\n".join(faults + ["", note])}
+
+
+def render_readme(text: str) -> str:
+    """README.md with its generated regions filled from the tables."""
+    tables = render_readme_tables()
+    return _REGION.sub(lambda m: m.group(1) + tables[m.group(2)] + "\n" + m.group(3), text)
+
+
 def _corpus_module():
     spec = importlib.util.spec_from_file_location("make_corpus",
                                                   RUNTIME / "tests" / "make_corpus.py")
@@ -270,7 +300,8 @@ def _corpus_module():
 
 def generate(with_corpus: bool = True) -> dict[str, bytes]:
     """path relative to export/runtime -> content."""
-    files = {HEADER: render_header(), SOURCE: render_source(), DICT: render_dict()}
+    files = {HEADER: render_header(), SOURCE: render_source(), DICT: render_dict(),
+             README: render_readme((RUNTIME / README).read_text())}
     out = {k: v.encode("ascii") for k, v in files.items()}
     if with_corpus:
         for path, text in _corpus_module().generate().items():

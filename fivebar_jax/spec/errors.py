@@ -87,7 +87,8 @@ FAULTS = (
           "limits.stuck_encoder_counts counts of measured motion (blocked robot or frozen "
           "encoder)"),
     Fault("overrun", 8, "controlled",
-          "limits.overrun_limit consecutive ticks ended after their deadline"),
+          "limits.overrun_limit late ticks in a row (the encoder read more than 1.5 periods "
+          "after the previous one, or on hardware a tick that ended past its deadline)"),
     Fault("torque_write", 9, "zero", "the hardware refused a torque command"),
 )
 

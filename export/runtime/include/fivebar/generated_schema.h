@@ -62,7 +62,7 @@ typedef enum {
     FB_FAULT_TRACKING_ERROR = 5, /* controlled stop: |theta_ref - theta| beyond limits.tracking_error_limit */
     FB_FAULT_SATURATION_TIME = 6, /* controlled stop: torque saturated for longer than limits.saturation_time_limit */
     FB_FAULT_STUCK_ENCODER = 7, /* zero stop: torque saturated for limits.stuck_encoder_time with fewer than limits.stuck_encoder_counts counts of measured motion (blocked robot or frozen encoder) */
-    FB_FAULT_OVERRUN = 8, /* controlled stop: limits.overrun_limit consecutive ticks ended after their deadline */
+    FB_FAULT_OVERRUN = 8, /* controlled stop: limits.overrun_limit late ticks in a row (the encoder read more than 1.5 periods after the previous one, or on hardware a tick that ended past its deadline) */
     FB_FAULT_TORQUE_WRITE = 9, /* zero stop: the hardware refused a torque command */
     FB_FAULT_COUNT_ = 10
 } fb_fault;
