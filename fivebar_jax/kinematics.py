@@ -22,6 +22,7 @@ import numpy as np
 
 from fivebar_jax import closed_form as cf
 from fivebar_jax.params import FiveBarParams
+from fivebar_jax.spec.limits import default_limits
 
 
 class KinematicsError(ValueError):
@@ -257,7 +258,8 @@ def reachability_margin(p: FiveBarParams, xy):
                               l5 + l4 - r5, r5 - jnp.abs(l5 - l4)], -1), axis=-1)
 
 
-DEFAULT_SINGULARITY_MARGIN = 0.05  # |sin| below which a configuration counts as near-singular
+# |sin| below which a configuration counts as near-singular: the runtime monitor's default
+DEFAULT_SINGULARITY_MARGIN = default_limits()["singularity_margin"]
 
 
 def check_reachable(p: FiveBarParams, xy, margin: float = 0.0) -> None:
