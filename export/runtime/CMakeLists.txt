@@ -34,7 +34,7 @@ endif()
 # ---- the controller library: no allocation and no I/O outside the loader ----
 add_library(fivebar STATIC
   src/kinematics.c src/dynamics.c src/control.c src/plant.c src/trajectory.c
-  src/gainfile.c src/sha256.c)
+  src/gainfile.c src/sha256.c src/generated_schema.c src/csv.c)
 target_include_directories(fivebar PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(fivebar PUBLIC m)
 
@@ -56,11 +56,21 @@ if(FIVEBAR_FUZZ)
   if(NOT CMAKE_C_COMPILER_ID MATCHES "Clang")
     message(FATAL_ERROR "FIVEBAR_FUZZ needs clang (cmake -DCMAKE_C_COMPILER=clang)")
   endif()
-  add_executable(fuzz_loader fuzz/fuzz_loader.c)
-  target_compile_options(fuzz_loader PRIVATE -fsanitize=fuzzer,address,undefined -g)
-  target_link_options(fuzz_loader PRIVATE -fsanitize=fuzzer,address,undefined)
-  target_link_libraries(fuzz_loader PRIVATE fivebar)
+  foreach(target fuzz_loader fuzz_eval_csv)
+    add_executable(${target} fuzz/${target}.c)
+    target_compile_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined -g)
+    target_link_options(${target} PRIVATE -fsanitize=fuzzer,address,undefined)
+    target_link_libraries(${target} PRIVATE fivebar)
+    target_compile_definitions(${target} PRIVATE
+      FB_FUZZ_GAINS="${CMAKE_CURRENT_SOURCE_DIR}/tests/data/valid_gains.toml")
+  endforeach()
 endif()
+# replay: the eval-CSV target over its seeds (a regression check of the entry point, no
+# mutation: the fuzzing itself needs FIVEBAR_FUZZ)
+add_executable(fuzz_eval_csv_replay fuzz/fuzz_eval_csv.c fuzz/replay_driver.c)
+target_link_libraries(fuzz_eval_csv_replay PRIVATE fivebar)
+target_compile_definitions(fuzz_eval_csv_replay PRIVATE
+  FB_FUZZ_GAINS="${CMAKE_CURRENT_SOURCE_DIR}/tests/data/valid_gains.toml")
 
 # ---- tests ----
 enable_testing()
@@ -82,12 +92,32 @@ add_test(NAME rt_safe_state_on_lost_encoder
   COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --duration 1
           --lose-encoder-at 100)
 set_tests_properties(rt_safe_state_on_lost_encoder PROPERTIES WILL_FAIL TRUE)
+# each monitor latches its named fault on its injected fault (exit 1, the fault on stderr)
+foreach(case "block-at;1500;stuck_encoder" "freeze-encoder-at;1500;stuck_encoder"
+        "reference-jump-at;1500:0.3;tracking_error" "payload;2.0;saturation_time"
+        "miss-deadlines-at;1500:5;overrun" "fail-torque-write-at;1500;torque_write")
+  list(GET case 0 option)
+  list(GET case 1 value)
+  list(GET case 2 fault)
+  add_test(NAME rt_fault_${fault}_on_${option}
+    COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --duration 3
+            --${option} ${value})
+  set_tests_properties(rt_fault_${fault}_on_${option} PROPERTIES
+    PASS_REGULAR_EXPRESSION "fault at tick [0-9]+: ${fault}")
+endforeach()
+add_test(NAME rt_refuses_unreachable_circle
+  COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --fast --circle-center 0.0775,0.60)
+set_tests_properties(rt_refuses_unreachable_circle PROPERTIES WILL_FAIL TRUE)
 add_test(NAME rt_epos2_stub_refuses
   COMMAND fivebar-rt run --gains ${TDATA}/valid_gains.toml --backend epos2 --duration 1)
 set_tests_properties(rt_epos2_stub_refuses PROPERTIES WILL_FAIL TRUE)
 add_test(NAME rt_check_plant COMMAND fivebar-rt check --plant ${TDATA}/valid_plant.toml)
+add_test(NAME rt_check_robot
+  COMMAND fivebar-rt check --gains ${TDATA}/valid_gains.toml --robot ${TDATA}/valid_robot.toml)
 add_test(NAME fuzz_loader_random_smoke
   COMMAND fuzz_loader_random -seconds=2 ${CORPUS})
+add_test(NAME fuzz_eval_csv_replay_seeds
+  COMMAND fuzz_eval_csv_replay ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/seeds_eval)
 
 install(TARGETS fivebar-rt RUNTIME DESTINATION bin)
 install(TARGETS fivebar fivebar_rtloop ARCHIVE DESTINATION lib)
