@@ -162,6 +162,42 @@ _SOLVER_OPTIONS = {"CLARABEL": {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol
                    "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000}}
 
 
+def consistency_constraints(pi, min_mass: float = 1e-4):
+    """cvxpy constraints that make the standard vector expression ``pi`` (22,) physically
+    consistent: per link m >= min_mass and the planar pseudo-inertia
+    [[Izz, hx, hy], [hx, m, 0], [hy, 0, m]] PSD (Izz about the centre of mass >= 0);
+    armature, viscous and Coulomb friction >= 0. Returns (constraints, {link: the 3x3 PSD
+    variable tied to that link's pseudo-inertia})."""
+    cons, pseudos = [], {}
+    for k in reg.LINKS:
+        i = reg.link_slice(k).start
+        m, hx, hy, izz = pi[i], pi[i + 1], pi[i + 2], pi[i + 3]
+        pseudo = cp.Variable((3, 3), PSD=True)
+        cons += [pseudo[0, 0] == izz, pseudo[0, 1] == hx, pseudo[0, 2] == hy,
+                 pseudo[1, 1] == m, pseudo[2, 2] == m, pseudo[1, 2] == 0, m >= min_mass]
+        pseudos[k] = pseudo
+    for j in reg.JOINTS:
+        cons += [pi[reg.index(f"{q}{j}")] >= 0 for q in ("ia", "fv", "fc")]
+    return cons, pseudos
+
+
+def solve_with_fallback(prob, solver: str | None = None, options: dict | None = None):
+    """Solve a cvxpy problem with Clarabel (SCS as fallback), at tight tolerances unless
+    ``options`` ({solver: {option: value}}) says otherwise; returns (status, solver used).
+    Status None when every solver raised."""
+    tried = [solver] if solver else ["CLARABEL", "SCS"]
+    status, used = None, None
+    for s in tried:
+        try:
+            prob.solve(solver=s, **(options or _SOLVER_OPTIONS).get(s, {}))
+        except cp.error.SolverError:
+            continue
+        status, used = prob.status, s
+        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            break
+    return status, used
+
+
 def consistent_fit(a, c, base, prior_pi, template: FiveBarParams, min_mass: float = 1e-4,
                    bounds: dict | None = None, prior_weight: float = 0.0,
                    solver: str | None = None, null_weight: float = 1e-8):
@@ -188,15 +224,7 @@ def consistent_fit(a, c, base, prior_pi, template: FiveBarParams, min_mass: floa
     if prior_weight > 0:
         obj = obj + prior_weight * cp.sum_squares(x - x_prior) / reg.N_PARAMS
     pi = cp.multiply(scale, x)
-    cons = []
-    for k in reg.LINKS:
-        i = reg.link_slice(k).start
-        m, hx, hy, izz = pi[i], pi[i + 1], pi[i + 2], pi[i + 3]
-        pseudo = cp.Variable((3, 3), PSD=True)
-        cons += [pseudo[0, 0] == izz, pseudo[0, 1] == hx, pseudo[0, 2] == hy,
-                 pseudo[1, 1] == m, pseudo[2, 2] == m, pseudo[1, 2] == 0, m >= min_mass]
-    for j in reg.JOINTS:
-        cons += [pi[reg.index(f"{q}{j}")] >= 0 for q in ("ia", "fv", "fc")]
+    cons, _ = consistency_constraints(pi, min_mass)
     for name, (lo, hi) in (bounds or {}).items():
         i = reg.index(name)
         if lo is not None:
@@ -204,21 +232,17 @@ def consistent_fit(a, c, base, prior_pi, template: FiveBarParams, min_mass: floa
         if hi is not None:
             cons.append(pi[i] <= hi)
     prob = cp.Problem(cp.Minimize(obj), cons)
-    tried = [solver] if solver else ["CLARABEL", "SCS"]
-    status, used = None, None
-    for s in tried:
-        try:
-            prob.solve(solver=s, **_SOLVER_OPTIONS.get(s, {}))
-        except cp.error.SolverError:
-            continue
-        status, used = prob.status, s
-        if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-            break
+    status, used = solve_with_fallback(prob, solver)
     if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
         raise ValueError(f"physically consistent estimate: solver status {status} "
                          "(bounds infeasible?)")
-    out = np.asarray(x.value) * scale
-    # Clean the solver's last digits: the PSD constraint holds to ~1e-9 relative.
+    return clean_consistent(np.asarray(x.value) * scale), {"solver": used, "status": status}
+
+
+def clean_consistent(pi):
+    """Clean a solver's last digits: the PSD constraint holds to ~1e-9 relative, so Izz is
+    raised to (hx^2 + hy^2) / m where it falls short and the drive terms to >= 0."""
+    out = np.array(pi, dtype=float)
     for k in reg.LINKS:
         sl = reg.link_slice(k)
         m, hx, hy, izz = out[sl]
@@ -226,7 +250,7 @@ def consistent_fit(a, c, base, prior_pi, template: FiveBarParams, min_mass: floa
     for j in reg.JOINTS:
         for qn in ("ia", "fv", "fc"):
             out[reg.index(f"{qn}{j}")] = max(out[reg.index(f"{qn}{j}")], 0.0)
-    return out, {"solver": used, "status": status}
+    return out
 
 
 def physically_consistent(problem: Problem, base, prior_pi, template: FiveBarParams,
