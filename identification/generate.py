@@ -24,7 +24,8 @@ from fivebar_jax import trajectories as tr
 from fivebar_jax.control import ControllerConfig, Gains
 from fivebar_jax.dynamics import inverse_dynamics
 from fivebar_jax.logs import write_log
-from fivebar_jax.params import FiveBarParams, _pytree_dataclass, params_to_dict, save_params
+from fivebar_jax.params import (FiveBarParams, _pytree_dataclass, _static, params_to_dict,
+                                save_params)
 from fivebar_jax.plants.analytic import AnalyticPlant
 from fivebar_jax.rollout import rollout
 
@@ -87,6 +88,34 @@ class NoisyActuator:
         return (self.inner.step(inner, tau + self.noise[k], dt), k + 1)
 
 
+@_pytree_dataclass
+class DelayedActuator:
+    """A plant whose drive applies each command ``latency`` seconds late: over a tick of dt
+    the previous command acts for ``latency`` (0 <= latency <= dt), the new one for the rest.
+
+    inner: any plant whose ``step`` takes any dt (the MuJoCo plants: a whole number of their
+    timesteps); latency [s]. State: (inner, previous command)."""
+
+    inner: Any
+    latency: float = _static(0.0)
+
+    @property
+    def params(self):
+        return getattr(self.inner, "params", None)
+
+    def init(self, theta0, omega0):
+        return (self.inner.init(theta0, omega0), jnp.zeros(2))
+
+    def observe(self, state):
+        return self.inner.observe(state[0])
+
+    def step(self, state, tau, dt):
+        inner, previous = state
+        if self.latency > 0:
+            inner = self.inner.step(inner, previous, self.latency)
+        return (self.inner.step(inner, tau, dt - self.latency), tau)
+
+
 def random_excitation(template: FiveBarParams, t, rng, n_harmonics: int = 5,
                       base_frequency: float = 0.25, amplitude: float = 0.35,
                       torque_fraction: float = 0.6, margin: float = 0.15, tries: int = 200):
@@ -147,13 +176,15 @@ def simulate_log(plant, model: FiveBarParams, gains: Gains, config: ControllerCo
 def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, seed: int = 0,
                   rate_hz: float = 1000.0, torque_noise: float = TORQUE_NOISE,
                   model: FiveBarParams | None = None, gains: Gains | None = None,
-                  config: ControllerConfig | None = None, progress=None) -> list:
+                  config: ControllerConfig | None = None, excitation: dict | None = None,
+                  progress=None) -> list:
     """Write ``n_runs`` logs ``run_{k}.csv`` (+ sidecar ``run_{k}.json``) of ``duration`` s
     at ``rate_hz`` into ``out_dir``, and ``truth.json`` (the plant's params, if it has them).
 
     plant: any pytree plant (default ``default_plant()``: the hidden robot, analytic);
     model/gains/config: the controller (default ``cad_prior()``, ``default_gains()``,
-    ``default_config()``). Returns the CSV paths.
+    ``default_config()``); excitation: keyword arguments of ``random_excitation`` (e.g.
+    base_frequency, amplitude). Returns the CSV paths.
     """
     plant = default_plant() if plant is None else plant
     model = cad_prior() if model is None else model
@@ -165,7 +196,7 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
     paths = []
     runs = range(n_runs) if progress is None else progress(range(n_runs), desc="generate")
     for k in runs:
-        traj, (theta0, a, b) = random_excitation(model, t, rng)
+        traj, (theta0, a, b) = random_excitation(model, t, rng, **(excitation or {}))
         cols, _ = simulate_log(plant, model, gains, config, traj, torque_noise, rng)
         meta = {
             "source": "fivebar_jax.identification.generate", "rate_hz": rate_hz,
@@ -174,7 +205,8 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
             "controller": config.to_dict(),
             "model_params": params_to_dict(model),
             "excitation": {"theta0": list(map(float, theta0)), "a": a.tolist(),
-                           "b": b.tolist(), "base_frequency": 0.25},
+                           "b": b.tolist(),
+                   "base_frequency": (excitation or {}).get("base_frequency", 0.25)},
             "torque_noise_std": torque_noise, "seed": seed, "run": k,
         }
         path = os.path.join(out_dir, f"run_{k}.csv")

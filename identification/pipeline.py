@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
 import numpy as np
 
 from fivebar_jax.params import FiveBarParams, validate_params
+from fivebar_jax.identification import drive as drv
 from fivebar_jax.identification import estimators as est
 from fivebar_jax.identification import logio
 from fivebar_jax.identification import preprocess as pre
 from fivebar_jax.identification import regressor as reg
+from fivebar_jax.identification import standard as std
 from fivebar_jax.identification import validation as val
 
 
@@ -21,6 +24,7 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
              torque_timing: str = "zoh",
              prior_weight: float = 0.0, bounds: dict | None = None,
              oe_iterations: int = 3, oe_optimizer: str = "gauss-newton",
+             latency: bool = True, distance: str = "entropic", ranges: bool = True,
              progress=None):
     """Identify inertia, armature and friction from logged runs.
 
@@ -31,7 +35,16 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
     mass of links 2 and 5); cutoff_hz: None chooses it from the data; out_dir: if given, the
     plots go there (torque.png, residuals.png, parameters.png); filter: "butter", "savgol" or
     "none" (noise-free logs); torque_timing: "zoh" (commands held over the tick, the
-    default) or "sample" (torque at the sample instant).
+    default) or "sample" (torque at the sample instant); latency: estimate the drive latency
+    from the logs (``drive.estimate_latency``) and, where it is identified, fit with the
+    torque aligned by it; distance: "entropic" or "frobenius", how the reported standard
+    parameters are chosen among those the logs cannot tell apart (nearest the prior, see
+    ``standard``); ranges: also report how far each undetermined parameter may move.
+
+    The params returned are the readable ones (``standard.closest_standard``): the fit's
+    base parameters, the rest nearest the prior. The report's "identifiability" says per
+    parameter what the logs determine (confidence intervals, leave-one-log-out spread,
+    flags) and "drive" the latency and the drive quantities the logs cannot tell.
 
     Every log is validated before anything is computed: a bad one raises LogError (one line).
     Returns (FiveBarParams, report dict). Raises ValueError if ``method`` is ls/wls and the
@@ -41,6 +54,8 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
         raise ValueError(f"unknown method {method!r} (choose from {list(est.METHODS)})")
     if filter not in pre.FILTERS:
         raise ValueError(f"unknown filter {filter!r} (choose from {list(pre.FILTERS)})")
+    if distance not in std.DISTANCES:
+        raise ValueError(f"unknown distance {distance!r} (choose from {list(std.DISTANCES)})")
     if not paths:
         raise ValueError("no logs given")
     t_start = time.perf_counter()
@@ -65,8 +80,20 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
     prior_pi = np.asarray(reg.vector_from_params(prior))
     t_prep = time.perf_counter()
 
-    ols = est.ordinary_ls(problem, base)
     wls = est.weighted_ls(problem, base)
+    delay = None
+    if latency:
+        delay, torque_rows = drv.estimate_latency(logs, samples, problem, base, wls.weights,
+                                                  prior, torque_timing)
+        if delay.identified:
+            problem = dataclasses.replace(problem, y=torque_rows(delay.latency_s))
+            samples, held_samples = ([pre.preprocess(log, cutoff_hz, filter,
+                                                     torque_timing=torque_timing,
+                                                     torque_delay_s=delay.latency_s)
+                                      for log in group] for group in (logs, held))
+            wls = est.weighted_ls(problem, base)
+    t_latency = time.perf_counter()
+    ols = est.ordinary_ls(problem, base)
     pi_lmi, lmi_info = est.physically_consistent(problem, base, prior_pi, prior, wls.weights,
                                                  prior_weight=prior_weight, bounds=bounds)
     t_lmi = time.perf_counter()
@@ -85,7 +112,11 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
     if violations:
         raise ValueError(f"method {method}: physically inconsistent estimate ({violations[0]}"
                          f"{'; ...' if len(violations) > 1 else ''}); use --method lmi")
-    params = validate_params(reg.params_from_vector(pi, prior))
+    t_readable = time.perf_counter()
+    pi_readable, identifiability = std.parameter_report(problem, base, wls, pi, prior_pi, prior,
+                                                        distance=distance, ranges=ranges)
+    t_readable = time.perf_counter() - t_readable
+    params = validate_params(reg.params_from_vector(pi_readable, prior))
 
     base_values = {m: base.matrix @ v for m, v in estimates.items()}
     report = {
@@ -104,8 +135,16 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
         "lmi": lmi_info,
         "fit_error": {m: val.relative_rms(problem.Y @ v, problem.y)
                       for m, v in estimates.items()},
-        "timing_s": {"read_and_preprocess": t_prep - t_start, "ls_wls_lmi": t_lmi - t_prep,
+        "identifiability": identifiability,
+        "readable_parameters": dict(zip(reg.PARAM_NAMES, map(float, pi_readable))),
+        "drive": (delay.to_dict() if delay is not None else
+                  {"latency_s": None, "reason": "not estimated (latency=False)",
+                   "not_identified": [{"quantity": k, "why": v}
+                                      for k, v in drv.NOT_IDENTIFIED.items()]}),
+        "timing_s": {"read_and_preprocess": t_prep - t_start,
+                     "latency": t_latency - t_prep, "ls_wls_lmi": t_lmi - t_latency,
                      "output_error": (t_end - t_lmi) if oe_info else 0.0,
+                     "identifiability": t_readable,
                      "total": time.perf_counter() - t_start},
     }
     if oe_info:

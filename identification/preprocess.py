@@ -119,9 +119,27 @@ class Samples:
 TORQUE_TIMING = ("zoh", "sample")
 
 
+def torque_shift(rate_hz: float, torque_timing: str, delay_s: float = 0.0) -> float:
+    """How much later [s] the logged torque acts than its time stamp: half a tick for a
+    command held over the tick ("zoh"), none for a sampled torque ("sample"), plus the
+    drive latency ``delay_s``."""
+    if torque_timing not in TORQUE_TIMING:
+        raise ValueError(f"torque_timing must be one of {TORQUE_TIMING}, got {torque_timing!r}")
+    return (0.5 / rate_hz if torque_timing == "zoh" else 0.0) + float(delay_s)
+
+
+def aligned_torque(t_log, tau_filtered, shift_s: float, t):
+    """The filtered logged torque (T, 2) that acts at the times ``t`` (N,) [s]: its value at
+    t - shift_s, linearly interpolated (the filtered signal is smooth on the tick scale),
+    held at the ends. (N, 2)."""
+    tq = np.asarray(t, dtype=float) - shift_s
+    return np.stack([np.interp(tq, t_log, tau_filtered[:, j]) for j in range(2)], axis=1)
+
+
 def preprocess(log, cutoff_hz: float | None = None, method: str = "butter",
                decimation: int | None = None, reversal_speed: float = 0.05,
-               drop_reversals: bool = True, torque_timing: str = "zoh") -> Samples:
+               drop_reversals: bool = True, torque_timing: str = "zoh",
+               torque_delay_s: float = 0.0) -> Samples:
     """Filter, differentiate, trim and decimate one ``Log``.
 
     cutoff_hz: None chooses it from the data (``choose_cutoff``); decimation: None keeps
@@ -129,7 +147,8 @@ def preprocess(log, cutoff_hz: float | None = None, method: str = "butter",
     reversal_speed [rad/s]: rows slower than this, or within one cut-off period of a
     velocity reversal, are marked keep = False. torque_timing: "zoh" (a command held over
     the tick [t_k, t_k+1), as the controller applies it: its filtered value is moved back
-    half a tick to t_k) or "sample" (the torque at t_k itself).
+    half a tick to t_k) or "sample" (the torque at t_k itself). torque_delay_s: a drive
+    latency [s] on top of that (the logged command acts that much later; see ``drive``).
     """
     if torque_timing not in TORQUE_TIMING:
         raise ValueError(f"torque_timing must be one of {TORQUE_TIMING}, got {torque_timing!r}")
@@ -138,9 +157,8 @@ def preprocess(log, cutoff_hz: float | None = None, method: str = "butter",
     if not 0 < fc < rate / 2:
         raise ValueError(f"cut-off {fc} Hz must be in (0, {rate / 2}) Hz for a {rate:g} Hz log")
     th, w, a = differentiate(log.theta, rate, fc, method)
-    tau = smooth(log.tau, rate, fc, method)
-    if torque_timing == "zoh":
-        tau = np.concatenate([tau[:1], 0.5 * (tau[1:] + tau[:-1])])
+    tau = aligned_torque(log.t, smooth(log.tau, rate, fc, method),
+                         torque_shift(rate, torque_timing, torque_delay_s), log.t)
     guard = int(np.ceil(rate / fc))
     keep = (reversal_mask(w, guard, reversal_speed) if drop_reversals
             else np.ones_like(w, dtype=bool))

@@ -2,7 +2,7 @@
 
 Validates every log first (one-line reason, exit 2, nothing written), then fits the base
 parameters (LS, WLS and the physically consistent LMI; ``--method oe`` adds the closed-loop
-output-error refinement), and writes the params JSON (what ``fivebar_jax.load_params``
+output-error refinement) with the drive latency, and writes the params JSON (what ``fivebar_jax.load_params``
 reads), a JSON report (``<out>.report.json``) and plots (``<out>_plots/``).
 """
 
@@ -30,6 +30,9 @@ def add_arguments(p):
     p.add_argument("--prior-weight", type=float, default=0.0,
                    help="regulariser toward the prior in every direction (poor excitation)")
     p.add_argument("--oe-iterations", type=int, default=3)
+    p.add_argument("--distance", choices=("entropic", "frobenius"), default="entropic",
+                   help="how the standard parameters the logs cannot tell apart are chosen: "
+                   "nearest the prior in this distance (default %(default)s)")
 
 
 def _paths(out):
@@ -56,7 +59,8 @@ def run(args) -> int:
                               cutoff_hz=args.cutoff, filter=args.filter,
                               torque_timing=args.torque_timing,
                               prior_weight=args.prior_weight,
-                              oe_iterations=args.oe_iterations, progress=progress)
+                              oe_iterations=args.oe_iterations, distance=args.distance,
+                              progress=progress)
     write_summary(report_path, report)
     save_params(params, args.out, extra={"source": "fivebar identify", "method": args.method,
                                          "logs": [str(x) for x in args.logs],
@@ -78,5 +82,15 @@ def run(args) -> int:
             line += ("; closed loop: "
                      + ", ".join(f"{e['filtered'] * 100:.3g} %" for e in d["closed_loop"]))
         print(line)
+    for line in report["identifiability"]["summary"][1:3]:
+        print(f"  {line}")
+    drive = report["drive"]
+    print("  drive latency: " + (f"{drive['latency_s'] * 1e3:.3g} ms (95 % "
+                                 f"{drive['ci95_s'][0] * 1e3:.3g} to "
+                                 f"{drive['ci95_s'][1] * 1e3:.3g} ms)"
+                                 if drive["latency_s"] is not None
+                                 else f"not identified ({drive['reason']})")
+          + "; not identifiable from these logs: "
+          + ", ".join(d["quantity"] for d in drive["not_identified"]))
     print(f"wrote {args.out}, {report_path}, {plot_dir}/")
     return 0
