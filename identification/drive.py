@@ -93,17 +93,20 @@ class TorqueRows:
         return self._raw(delay_s) - self.offset
 
 
-def _reference_rows(logs, samples, template, base, offset_ticks: int):
-    """Base regressor (n, r) along each log's reference, ``offset_ticks`` after each kept
-    sample (rows in the problem's order)."""
-    out = []
+def _reference_instruments(logs, samples, template, base, weights, p0):
+    """Instruments (n, r + 1): the weighted base regressor along each log's reference at the
+    kept samples, and the rate of the torque it predicts with base values ``p0`` (finite
+    differences over the decimated samples), in the problem's row order."""
+    cols, rates = [], []
     for log, s in zip(logs, samples):
         idx = np.arange(0, log.n, s.decimation)[:len(s.t)]
-        idx = np.clip(idx + offset_ticks, 0, log.n - 1)
         th, w, a = (jnp.asarray(np.asarray(x)[idx]) for x in log.reference)
-        y = np.asarray(reg.regressor(template, th, w, a))  # (N, 2, 22)
-        out.append(y[s.keep])
-    return base.columns(np.concatenate(out))
+        y = base.columns(np.asarray(reg.regressor(template, th, w, a)))  # (N, 2, r)
+        rate = np.gradient(y @ p0, s.t, axis=0)  # (N, 2)
+        cols.append(y[s.keep])
+        rates.append(rate[s.keep])
+    return np.column_stack([np.concatenate(cols) * weights[:, None],
+                            np.concatenate(rates) * weights])
 
 
 def _iv_solve(z, x, y):
@@ -140,10 +143,7 @@ def estimate_latency(logs, samples, problem, base, weights, template,
     p0 = np.linalg.lstsq(yb, problem.y * weights, rcond=None)[0]
     have_ref = all(log.reference is not None for log in logs)
     if have_ref:
-        y_ref = _reference_rows(logs, samples, template, base, 0) * weights[:, None]
-        rate_ref = (_reference_rows(logs, samples, template, base, 1)
-                    - _reference_rows(logs, samples, template, base, -1)) @ p0 / (2 * dt)
-        z = np.column_stack([y_ref, rate_ref * weights])
+        z = _reference_instruments(logs, samples, template, base, weights, p0)
     d = 0.0
     for _ in range(iterations):
         target = rows(d) * weights
