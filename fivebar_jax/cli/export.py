@@ -1,8 +1,13 @@
 """``fivebar export``: write the gain file the robot loads (and optionally its C header and a
 ros2_control YAML) from identified params and tuned gains.
 
-    fivebar export --params params.json --gains gains.json --out gains.toml
-                   [--header gains.h] [--ros2-yaml gains.yaml]
+    fivebar export --gains gains.json --out gains.toml [--params params.json]
+                   [--header gains.h] [--ros2-yaml gains.yaml] [--trajectory path.csv]
+
+The params are the controller model the gains JSON records (what ``fivebar tune`` tuned
+with); a --params that differs from them is refused. With --trajectory the reference the
+runtime plays is written next to the gain file (OUT without suffix + _reference.csv, the
+CSV ``fivebar-rt run --reference`` reads), checked against the exported limits.
 
 The controller settings come from the gains JSON's "controller" object when it has one
 (ControllerConfig fields), else the defaults (1 kHz, quantised encoder, raw velocity, no
@@ -13,6 +18,7 @@ OUT_summary.json (values, stability margins kv kp / ki, provenance).
 
 from __future__ import annotations
 
+import json
 import os
 
 from fivebar_jax.cli.controller_options import (
@@ -20,15 +26,20 @@ from fivebar_jax.cli.controller_options import (
     add_controller_arguments,
     controller_config,
 )
+from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 
 def add_arguments(p):
-    p.add_argument("--params", required=True, help="params JSON (what `fivebar identify` writes)")
+    p.add_argument("--params", help="params JSON (what `fivebar identify` writes; default: the "
+                   "one the gains JSON records; a different one is refused)")
     p.add_argument("--gains", required=True, help="gains JSON with kp, kv, ki (`fivebar tune`)")
     p.add_argument("--out", required=True, help="gain file to write (TOML, fivebar-gains/1)")
     p.add_argument("--header", help="also write a C header with the values as static data")
     p.add_argument("--ros2-yaml", help="also write a ros2_control-style parameter YAML")
     p.add_argument("--summary", help="JSON summary (default: OUT without suffix + _summary.json)")
+    p.add_argument("--trajectory", metavar="FILE",
+                   help="also write the reference the runtime plays (OUT without suffix + "
+                        "_reference.csv) from a " + FILE_HELP)
     add_controller_arguments(p, "the gains JSON's controller section (what `fivebar tune` "
                                 "tuned for), else " + RUNTIME_DEFAULTS)
     p.add_argument("--max-velocity", type=float, nargs=2, metavar=("W2", "W5"),
@@ -52,13 +63,28 @@ def run(args) -> int:
     # the model goes to the robot at full precision, whatever the caller's default dtype
     jax.config.update("jax_enable_x64", True)
 
-    from fivebar_jax.io.gains_json import load_gains_and_bytes
     from fivebar_jax.export import gainfile as gfm
-    from fivebar_jax.io.params_json import load_params_and_bytes
+    from fivebar_jax.export.runner import reference_csv_text
+    from fivebar_jax.io.gains_json import (
+        check_params_match,
+        format_gains,
+        load_gains_and_bytes,
+        tuned_params_spec,
+    )
+    from fivebar_jax.io.params_json import load_params_and_bytes, params_to_dict, resolve_params
     from fivebar_jax.io.summary_json import write_summary
 
-    params, params_bytes = load_params_and_bytes(args.params)
     gains, gains_doc, gains_bytes = load_gains_and_bytes(args.gains)
+    spec = args.params or tuned_params_spec(gains_doc)
+    if spec is None:
+        raise ValueError(f"{args.gains} records no params; give --params")
+    if spec in ("paper", "virtual"):
+        params = resolve_params(spec, None)
+        params_bytes = json.dumps(params_to_dict(params), sort_keys=True).encode()
+        check_params_match(gains_doc, params, None, spec)
+    else:
+        params, params_bytes = load_params_and_bytes(spec)
+        check_params_match(gains_doc, params, params_bytes, spec)
     config = _config(gains_doc, args)
     limits = gfm.Limits()
     if args.max_velocity is not None:
@@ -72,6 +98,14 @@ def run(args) -> int:
     # render everything first: nothing is written unless all of it can be
     header = gfm.render_c_header(gf) if args.header else None
     ros = gfm.render_ros2_yaml(gf) if args.ros2_yaml else None
+    reference_path, reference, trajectory_info = None, None, None
+    if args.trajectory:
+        from fivebar_jax.cli.trajectory_options import load_files
+
+        trajs, infos = load_files([args.trajectory], gf.params, config.rate_hz, limits=limits)
+        reference = reference_csv_text(trajs[0].reference, config.rate_hz)
+        trajectory_info = infos[0]
+        reference_path = os.path.splitext(args.out)[0] + "_reference.csv"
 
     from fivebar_jax.io.atomic import write_text_atomic
 
@@ -83,8 +117,12 @@ def run(args) -> int:
     if ros is not None:
         write_text_atomic(args.ros2_yaml, ros)
         written.append(args.ros2_yaml)
+    if reference is not None:
+        write_text_atomic(reference_path, reference)
+        written.append(reference_path)
     summary_path = args.summary or os.path.splitext(args.out)[0] + "_summary.json"
-    summary = gfm.summary(gf) | {"files": written}
+    summary = gfm.summary(gf) | {"files": written, "params": spec,
+                                 "reference": reference_path, "trajectory": trajectory_info}
     write_summary(summary_path, summary)
 
     g = gf.gains.to_dict()
@@ -92,9 +130,12 @@ def run(args) -> int:
                         for m in summary["stability_margin_kvkp_over_ki"])
     print(f"fivebar export: wrote {', '.join(written)} (schema {gfm.SCHEMA}, sha256 "
           f"{gf.sha256[:12]}...)")
-    print(f"  kp = {g['kp']}, kv = {g['kv']}, ki = {g['ki']}; stability margin kv kp / ki = "
-          f"{margins}")
+    print(f"  {format_gains(g)}; stability margin kv kp / ki = {margins}")
+    print(f"  params {spec}")
     print(f"  {config.rate_hz:g} Hz, quantise {config.quantize}, velocity cut-off "
           f"{config.velocity_cutoff_hz or 'none'}, delay {config.delay_ticks}; torque limit "
           f"{summary['torque_limit']} N m; summary {summary_path}")
+    if reference_path:
+        print(f"  the runtime plays it with: fivebar-rt run --gains {args.out} "
+              f"--reference {reference_path}")
     return 0

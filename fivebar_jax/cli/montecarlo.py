@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 
+from fivebar_jax.cli.trajectory_options import FILE_HELP
+
 
 def add_arguments(p):
     p.add_argument("--params", required=True,
@@ -23,9 +25,14 @@ def add_arguments(p):
     p.add_argument("--n", type=int, required=True, help="number of rollouts")
     p.add_argument("--model-params", help="controller model params (default: --params)")
     p.add_argument("--out", default="runs/montecarlo", help="output folder (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, default=5.0, help="horizon [s]")
-    p.add_argument("--period", type=float, default=4.0, help="circle period [s]")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the sampled plants (default %(default)s)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="horizon [s] (default 5, or the trajectory file's length)")
+    p.add_argument("--period", type=float, default=4.0,
+                   help="circle period [s] (without --trajectory)")
+    p.add_argument("--trajectory", metavar="FILE",
+                   help="reference instead of the paper's circle: a " + FILE_HELP)
     p.add_argument("--uncertainty", help="JSON of montecarlo.Uncertainty fields "
                    "(default: mass 5 %%, inertia 10 %%, com 2 %%, armature 10 %%, friction "
                    "30 %%, payload 0-50 g)")
@@ -40,8 +47,10 @@ def add_arguments(p):
                    help="rollouts recorded in full for the error envelope")
     p.add_argument("--float32", action="store_true",
                    help="run in float32 (accelerators); default float64")
-    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
+                   help="plant integrator (default %(default)s)")
+    p.add_argument("--substeps", type=int, default=1,
+                   help="plant substeps per tick (default %(default)s)")
 
 
 def plot_histograms(path, samples, stats):
@@ -109,7 +118,7 @@ def run(args) -> int:
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
     for name in ("duration", "period"):
-        if not getattr(args, name) > 0:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise ValueError(f"--{name} must be > 0")
     if (args.chunk is not None and args.chunk < 1) or args.traces < 0 or args.substeps < 1:
         raise ValueError("--chunk and --substeps must be >= 1, --traces >= 0")
@@ -122,9 +131,17 @@ def run(args) -> int:
     changes = {k: v for k, v in (("sensor_noise_counts", args.sensor_noise),
                                  ("delay_probability", args.delay_probability)) if v is not None}
     unc = dataclasses.replace(unc, **changes)
+    reference, trajectory_info = None, None
+    if args.trajectory:
+        from fivebar_jax.cli.trajectory_options import load_files
+
+        trajs, infos = load_files([args.trajectory], model_p, config.rate_hz, args.duration)
+        reference, trajectory_info = trajs[0].reference, infos[0]
 
     report = mc.run_montecarlo(plant_p, model_p, gains, args.n, seed=args.seed, config=config,
-                               uncertainty=unc, duration=args.duration, period=args.period,
+                               uncertainty=unc, reference=reference,
+                               duration=5.0 if args.duration is None else args.duration,
+                               period=args.period,
                                chunk_size=args.chunk, n_traces=args.traces,
                                dtype=jnp.float32 if args.float32 else None,
                                integrator=args.integrator, substeps=args.substeps)
@@ -138,7 +155,8 @@ def run(args) -> int:
                                      report["envelope"], floor))
     summary = {"settings": report["settings"], "statistics": stats,
                "timing": report["timing"], "stability": stability_margins(gains, config),
-               "gains_file": args.gains, "figures": figures}
+               "gains_file": args.gains, "figures": figures,
+               "trajectory": trajectory_info or {"kind": "circle", "period_s": args.period}}
     write_summary(os.path.join(args.out, "summary.json"), summary)
     r, pk = stats["rms_error"], stats["peak_torque"]
     print(f"{args.n} rollouts x {report['settings']['duration_s']:g} s at "

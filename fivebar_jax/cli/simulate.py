@@ -11,11 +11,16 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import add_controller_arguments, controller_config
+from fivebar_jax.cli.trajectory_options import FILE_HELP
+
+BUILTIN_TRAJECTORIES = ("circle", "line", "p2p")
 
 
 def add_arguments(p):
     p.add_argument("--out", default="runs/simulate", help="output folder (default %(default)s)")
-    p.add_argument("--trajectory", choices=("circle", "line", "p2p"), default="circle")
+    p.add_argument("--trajectory", default="circle", metavar="circle|line|p2p|FILE",
+                   help="the paper's circle (default), a straight line or a point-to-point "
+                        "move between --start and --end, or a " + FILE_HELP)
     p.add_argument("--period", type=float, default=8.0, help="circle period [s]")
     p.add_argument("--diameter", type=float, default=0.100, help="circle diameter [m]")
     p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350), metavar=("X", "Y"),
@@ -26,17 +31,23 @@ def add_arguments(p):
                    help="line/p2p start point [m]")
     p.add_argument("--end", type=float, nargs=2, default=(0.12, 0.37), metavar=("X", "Y"),
                    help="line/p2p end point [m]")
-    p.add_argument("--duration", type=float, default=8.0, help="simulated time [s]")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated time [s] (default 8, or the trajectory file's length)")
     p.add_argument("--gains", help="gains JSON (kp, kv, ki); default the paper's Kp=20, Kv=10")
-    p.add_argument("--kp", type=float, nargs=2, metavar=("K2", "K5"))
-    p.add_argument("--kv", type=float, nargs=2, metavar=("K2", "K5"))
-    p.add_argument("--ki", type=float, nargs=2, metavar=("K2", "K5"))
+    p.add_argument("--kp", type=float, nargs=2, metavar=("K2", "K5"),
+                   help="proportional gains [1/s^2] (override --gains)")
+    p.add_argument("--kv", type=float, nargs=2, metavar=("K2", "K5"),
+                   help="velocity gains [1/s] (override --gains)")
+    p.add_argument("--ki", type=float, nargs=2, metavar=("K2", "K5"),
+                   help="integral gains [1/s^3] (override --gains)")
     p.add_argument("--plant-params", help="params JSON of the simulated robot "
                    "(default: the paper's; 'virtual' for the built-in virtual robot)")
     p.add_argument("--model-params", help="params JSON of the controller's model "
                    "(default: the plant's; 'paper' or 'virtual' for the built-ins)")
-    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
-    p.add_argument("--substeps", type=int, default=4, help="plant substeps per 1 kHz tick")
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
+                   help="plant integrator (default %(default)s)")
+    p.add_argument("--substeps", type=int, default=4,
+                   help="plant substeps per control tick (default %(default)s)")
     add_controller_arguments(p, "1 kHz, exact angles (no quantisation, as in the paper's "
                                 "simulation), raw differenced velocity, no delay, saturation on")
 
@@ -60,6 +71,12 @@ def resolve_gains(args):
 
 def make_trajectory(p, args, t):
     from fivebar_jax.control import trajectories as tr
+
+    if args.trajectory not in BUILTIN_TRAJECTORIES:
+        from fivebar_jax.cli.trajectory_options import load_files
+
+        rate = 1.0 / float(t[1] - t[0])
+        return load_files([args.trajectory], p, rate, duration=args.duration)[0][0]
 
     if args.trajectory == "circle":
         if not args.period > 0 or not args.diameter > 0:
@@ -91,13 +108,17 @@ def run(args) -> int:
     plant_p = resolve_params(args.plant_params, FiveBarParams.paper())
     model_p = resolve_params(args.model_params, plant_p)
     gains = resolve_gains(args)
-    if not args.duration > 0:
+    if args.duration is None and args.trajectory in BUILTIN_TRAJECTORIES:
+        args.duration = 8.0
+    if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
     if args.substeps < 1:
         raise ValueError(f"--substeps must be >= 1, got {args.substeps}")
     config = controller_config(args, ControllerConfig(quantize=False))
-    t = ticks(args.duration, config.rate_hz)
+    t = ticks(args.duration or 1.0, config.rate_hz)
     traj = make_trajectory(model_p, args, t)
+    t = traj.t
+    duration = float(t.shape[0]) / config.rate_hz
     check_trajectory(model_p, traj)
 
     plant = AnalyticPlant(plant_p, args.integrator, args.substeps)
@@ -123,7 +144,7 @@ def run(args) -> int:
     figures = plots.run_figures(args.out, traj, trace, xy, plant_p.actuators.torque_limit)
     err = np.asarray(traj.theta - trace.theta)
     result = {
-        "trajectory": args.trajectory, "duration_s": args.duration, "rate_hz": config.rate_hz,
+        "trajectory": args.trajectory, "duration_s": duration, "rate_hz": config.rate_hz,
         "gains": gains.to_dict(),
         "max_joint_error_rad": np.abs(err).max(0),
         "rms_joint_error_rad": np.asarray(summary.rms_error),
@@ -134,7 +155,7 @@ def run(args) -> int:
         "log": log_path, "figures": figures,
     }
     write_summary(os.path.join(args.out, "summary.json"), result)
-    print(f"simulated {args.duration:g} s at {config.rate_hz:g} Hz ({args.trajectory}); "
+    print(f"simulated {duration:g} s at {config.rate_hz:g} Hz ({args.trajectory}); "
           f"max joint error {np.abs(err).max():.4g} rad, max |tau| "
           f"{float(jnp.max(summary.max_tau)):.3f} N m; wrote {args.out}/")
     return 0

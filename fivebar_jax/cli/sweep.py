@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 BUILTIN_INITS = ("paper-hardware", "paper-simulation")
 
@@ -42,14 +43,19 @@ def add_arguments(p):
                         "paper-simulation or gains JSON files")
     p.add_argument("--train-periods", type=float, nargs="+", default=[3.0, 6.0],
                    help="circle periods of the tuning sweep's training set [s]")
-    p.add_argument("--steps", type=int, default=8, help="tuning iterations per run")
+    p.add_argument("--trajectory", nargs="+", default=[], metavar="FILE",
+                   help="trajectory files: the tuning sweep's training set (instead of the "
+                        "circles) and rows of the evaluation sweep; each a " + FILE_HELP)
+    p.add_argument("--steps", type=int, default=8,
+                   help="tuning iterations per run (default %(default)s)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam", "lbfgs"),
-                   default="gauss-newton")
+                   default="gauss-newton", help="tuning optimiser (default %(default)s)")
     p.add_argument("--duration", type=float, default=2.0, help="training horizon [s]")
     p.add_argument("--eval-duration", type=float, default=7.0, help="evaluation horizon [s]")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
     add_controller_arguments(p, RUNTIME_DEFAULTS)
-    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
+                   help="plant integrator (default %(default)s)")
 
 
 def _init_gains(spec):
@@ -85,7 +91,7 @@ def plot_error_vs_speed(path, rows):
     for k, name in enumerate(names):
         groups = {}
         for r in rows:
-            if r["gains"] == name:
+            if r["gains"] == name and r["period_s"] is not None:
                 groups.setdefault((r["diameter_m"], r["center_x_m"], r["center_y_m"]), []).append(r)
         for g, (key, rs) in enumerate(groups.items()):
             rs = sorted(rs, key=lambda r: r["speed_m_s"])
@@ -167,6 +173,14 @@ def run(args) -> int:
     circle0 = {"center": centers[0], "diameter": args.diameters[0], "ramp": args.ramp}
     train = tu.paper_circles(model_p, args.train_periods, args.duration, config.rate_hz,
                              **circle0)
+    file_refs = []
+    if args.trajectory:
+        from fivebar_jax.cli.trajectory_options import load_files
+        from fivebar_jax.io.trajectory_csv import stack_references
+
+        trajs, infos = load_files(args.trajectory, model_p, config.rate_hz)
+        train = stack_references(trajs)
+        file_refs = [(os.path.basename(i["path"]), t) for i, t in zip(infos, trajs)]
     # one problem for every tuning run (only the weights change): its kernels compile once
     base = tu.make_problem(plant_p, model_p, train, config, integrator=args.integrator)
 
@@ -198,7 +212,8 @@ def run(args) -> int:
     for name, g in progress(gain_sets, desc="sweep: evaluating", unit="gain set"):
         ev = tu.evaluate_gains(plant_p, model_p, g, refs, config, args.integrator)
         for i, (d, c, T) in enumerate(circles):
-            rows.append({"gains": name, "period_s": T, "diameter_m": d, "center_x_m": c[0],
+            rows.append({"gains": name, "trajectory": "circle", "period_s": T,
+                         "diameter_m": d, "center_x_m": c[0],
                          "center_y_m": c[1], "speed_m_s": float(np.pi * d / T),
                          "rms_error_rad": float(np.sqrt(np.mean(ev["rms_error"][i] ** 2))),
                          "max_error_rad": float(ev["max_error"][i].max()),
@@ -206,6 +221,19 @@ def run(args) -> int:
                          "max_torque_Nm": float(ev["max_tau_cmd"][i].max()),
                          "saturated_ticks": int(ev["saturated_ticks"][i].max()),
                          "failed": bool(ev["failed"][i]),
+                         **{k: v[0] for k, v in g.to_dict().items()}})
+        for label, traj in file_refs:
+            ev = tu.evaluate_gains(plant_p, model_p, g, tuple(x[None] for x in traj.reference),
+                                   config, args.integrator)
+            speed = float(np.max(np.linalg.norm(np.asarray(traj.vxy), axis=-1)))
+            rows.append({"gains": name, "period_s": None, "diameter_m": None,
+                         "center_x_m": None, "center_y_m": None, "speed_m_s": speed,
+                         "rms_error_rad": float(np.sqrt(np.mean(ev["rms_error"][0] ** 2))),
+                         "max_error_rad": float(ev["max_error"][0].max()),
+                         "rms_torque_Nm": float(np.sqrt(np.mean(ev["rms_tau"][0] ** 2))),
+                         "max_torque_Nm": float(ev["max_tau_cmd"][0].max()),
+                         "saturated_ticks": int(ev["saturated_ticks"][0].max()),
+                         "failed": bool(ev["failed"][0]), "trajectory": label,
                          **{k: v[0] for k, v in g.to_dict().items()}})
     for t in tuned:  # the Pareto axes: averages over the evaluation circles
         mine = [r for r in rows if r["gains"] == t["name"]]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
 
@@ -34,15 +35,22 @@ def add_arguments(p):
                    help="iterations (gauss-newton: Jacobians) (default %(default)s)")
     p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate")
     p.add_argument("--periods", type=float, nargs="+", default=list(DEFAULT_PERIODS),
-                   help="circle periods of the training set [s]")
+                   help="circle periods of the training set [s] (without --trajectory)")
+    p.add_argument("--trajectory", nargs="+", metavar="FILE",
+                   help="training set of trajectory files instead of the circles: "
+                        + FILE_HELP)
+    p.add_argument("--holdout-trajectory", nargs="+", default=[], metavar="FILE",
+                   help="trajectory files only evaluated (before/after), not tuned on")
     p.add_argument("--encoder-phases", type=int, default=4,
                    help="average the cost over this many sub-count offsets of the encoder "
                         "grid (smooths the cost's quantisation roughness; costs that many "
                         "times the rollouts; default %(default)s)")
-    p.add_argument("--duration", type=float, default=3.0,
-                   help="horizon of each training rollout [s] (default %(default)s)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="horizon of each training rollout [s] (default 3 for circles, the "
+                        "whole file for --trajectory)")
     p.add_argument("--eval-duration", type=float, default=7.0,
-                   help="horizon of the before/after evaluation [s] (default %(default)s)")
+                   help="horizon of the before/after evaluation on circles [s] (default "
+                        "%(default)s; trajectory files are evaluated whole)")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
     p.add_argument("--diameter", type=float, default=0.100, help="circle diameter [m]")
     p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350),
@@ -104,44 +112,82 @@ def plot_loss(path, history, title):
     return save_figure(fig, path)
 
 
-def plot_tracking(path, t, errors_before, errors_after, periods, floor):
-    """|theta_ref - theta| of each joint over time, initial vs tuned gains, per period."""
+def plot_tracking(path, ts, errors_before, errors_after, titles, floor):
+    """|theta_ref - theta| of each joint over time, initial vs tuned gains, one panel per
+    reference; ts, errors_*: lists (one (T,) / (T, 2) array per reference)."""
     import numpy as np
 
     from fivebar_jax.plots.figure import plt, save_figure
 
-    n = len(periods)
-    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+    n = len(titles)
+    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
         for j, ls in enumerate(("-", "--")):
-            ax.semilogy(t, np.abs(errors_before[i, :, j]) + 1e-9, ls, color="C3", lw=0.6,
+            ax.semilogy(ts[i], np.abs(errors_before[i][:, j]) + 1e-9, ls, color="C3", lw=0.6,
                         label=f"initial, joint {(2, 5)[j]}")
-            ax.semilogy(t, np.abs(errors_after[i, :, j]) + 1e-9, ls, color="C0", lw=0.6,
+            ax.semilogy(ts[i], np.abs(errors_after[i][:, j]) + 1e-9, ls, color="C0", lw=0.6,
                         label=f"tuned, joint {(2, 5)[j]}")
         ax.axhline(floor, color="k", ls=":", lw=0.8, label="quantisation RMS")
-        ax.set(ylabel="|error| [rad]", title=f"circle period {periods[i]:g} s")
+        ax.set(ylabel="|error| [rad]", title=titles[i])
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, ncol=3)
     axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
     return save_figure(fig, path)
 
 
-def plot_error_by_period(path, periods, rms_before, rms_after, floor):
+def plot_error_by_period(path, labels, rms_before, rms_after, floor, xlabel="circle period"):
     import numpy as np
 
     from fivebar_jax.plots.figure import plt, save_figure
 
-    x = np.arange(len(periods))
+    x = np.arange(len(labels))
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.bar(x - 0.2, rms_before, 0.4, color="C3", label="initial gains")
     ax.bar(x + 0.2, rms_after, 0.4, color="C0", label="tuned gains")
     ax.axhline(floor, color="k", ls=":", label="quantisation RMS q / sqrt(12)")
     ax.set_yscale("log")
-    ax.set_xticks(x, [f"{p:g} s" for p in periods])
-    ax.set(xlabel="circle period", ylabel="RMS joint error [rad]",
+    ax.set_xticks(x, labels, rotation=20 if len(labels) > 4 else 0, fontsize=7)
+    ax.set(xlabel=xlabel, ylabel="RMS joint error [rad]",
            title="Tracking before and after tuning")
     ax.legend()
+    fig.tight_layout()
     return save_figure(fig, path)
+
+
+def _references(args, model_p, config):
+    """(training batch, evaluation batches (list, one per reference), labels, the
+    "trajectories" record of the gains JSON)."""
+    from fivebar_jax.studies import tuning as tu
+
+    if not args.trajectory:
+        if args.holdout_trajectory:
+            raise ValueError("--holdout-trajectory needs --trajectory (the training files)")
+        duration = 3.0 if args.duration is None else args.duration
+        circle_kw = {"center": tuple(args.center), "diameter": args.diameter,
+                     "ramp": args.ramp}
+        train = tu.paper_circles(model_p, args.periods, duration, config.rate_hz, **circle_kw)
+        evaluation = [tu.paper_circles(model_p, [T], args.eval_duration, config.rate_hz,
+                                       **circle_kw) for T in args.periods]
+        labels = [f"circle {T:g} s" for T in args.periods]
+        record = {"kind": "circle", "periods_s": list(args.periods), "duration_s": duration,
+                  "ramp_s": args.ramp, "diameter_m": args.diameter,
+                  "center_m": list(args.center), "rate_hz": config.rate_hz}
+        return train, evaluation, labels, record
+    from fivebar_jax.cli.trajectory_options import load_files
+    from fivebar_jax.io.trajectory_csv import stack_references
+
+    train_trajs, train_info = load_files(args.trajectory, model_p, config.rate_hz,
+                                         args.duration)
+    whole = (load_files(args.trajectory, model_p, config.rate_hz)[0] if args.duration
+             else train_trajs)
+    hold_trajs, hold_info = load_files(args.holdout_trajectory, model_p, config.rate_hz)
+    evaluation = [tuple(x[None] for x in tr.reference) for tr in whole + hold_trajs]
+    labels = ([os.path.basename(f) for f in args.trajectory]
+              + [os.path.basename(f) + " (held out)" for f in args.holdout_trajectory])
+    record = {"kind": "files", "files": train_info, "holdout": hold_info,
+              "duration_s": args.duration, "rate_hz": config.rate_hz}
+    return stack_references(train_trajs), evaluation, labels, record
 
 
 def run(args) -> int:
@@ -151,18 +197,18 @@ def run(args) -> int:
     import numpy as np
 
     from fivebar_jax.control import stability as st
-    from fivebar_jax.control import trajectories as tr
     from fivebar_jax.studies import tuning as tu
     from fivebar_jax.io.atomic import write_json_atomic
     from fivebar_jax.cli.controller_options import runtime_controller
     from fivebar_jax.control.ctc import Gains, quantization_rms
-    from fivebar_jax.io.gains_json import read_gains_json
-    from fivebar_jax.io.params_json import params_to_dict, resolve_params
+    from fivebar_jax.io.gains_json import format_gains, read_gains_json
+    from fivebar_jax.io.gains_json import file_bytes, file_sha256, params_source_record
+    from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.uncertainty_json import read_uncertainty
     from fivebar_jax.io.summary_json import to_jsonable, write_summary
 
     for name in ("duration", "eval_duration", "diameter"):
-        if not getattr(args, name) > 0:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0")
     if not all(T > 0 for T in args.periods):
         raise ValueError("--periods must all be > 0")
@@ -181,8 +227,7 @@ def run(args) -> int:
     if args.risk == "cvar" and optimizer == "gauss-newton":
         raise ValueError("--risk cvar needs --optimizer adam or lbfgs (Gauss-Newton minimises "
                          "a mean of squares)")
-    circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
-    train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
+    train, evaluation, labels, trajectories = _references(args, model_p, config)
     train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
     uncertainty = read_uncertainty(args.uncertainty) if args.samples else None
 
@@ -193,33 +238,32 @@ def run(args) -> int:
         cvar_alpha=args.cvar_alpha, seed=args.seed, min_decay_rate=min_decay,
         integrator=args.integrator, substeps=args.substeps)
 
-    # before / after on full circles (nominal plant)
-    evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, config.rate_hz,
-                                  **circle_kw)
-    before = tu.evaluate_gains(plant_p, model_p, init, evaluation, config, args.integrator,
-                               args.substeps)
-    after = tu.evaluate_gains(plant_p, model_p, gains, evaluation, config, args.integrator,
-                              args.substeps)
+    # before / after on each whole reference (nominal plant), one call per reference
+    def evaluate(g):
+        runs = [tu.evaluate_gains(plant_p, model_p, g, ref, config, args.integrator,
+                                  args.substeps) for ref in evaluation]
+        return {k: np.concatenate([r[k] for r in runs]) if k != "error" else
+                [r[k][0] for r in runs] for k in runs[0]}
+
+    before, after = evaluate(init), evaluate(gains)
     rms = lambda r: np.sqrt(np.mean(r["rms_error"] ** 2, axis=1))  # noqa: E731  both joints
     floor = quantization_rms(model_p)
 
     out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
     os.makedirs(out_dir, exist_ok=True)
-    t = np.asarray(tr.ticks(args.eval_duration, config.rate_hz))
+    ts = [np.arange(len(e)) / config.rate_hz for e in before["error"]]
     figures = [
         plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
                   f"fivebar tune ({optimizer})"),
-        plot_tracking(os.path.join(out_dir, "tracking.png"), t, before["error"],
-                      after["error"], args.periods, floor),
-        plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), args.periods,
-                             rms(before), rms(after), floor),
+        plot_tracking(os.path.join(out_dir, "tracking.png"), ts, before["error"],
+                      after["error"], labels, floor),
+        plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), labels,
+                             rms(before), rms(after), floor,
+                             "reference" if args.trajectory else "circle period"),
     ]
-    trajectories = {"kind": "circle", "periods_s": list(args.periods),
-                    "duration_s": args.duration, "ramp_s": args.ramp,
-                    "diameter_m": args.diameter, "center_m": list(args.center),
-                    "rate_hz": config.rate_hz}
     evaluation_summary = {
-        "duration_s": args.eval_duration, "periods_s": list(args.periods),
+        "duration_s": [len(e) / config.rate_hz for e in before["error"]],
+        "references": labels,
         "rms_error_rad": {"initial": rms(before), "tuned": rms(after)},
         "improvement": rms(before) / rms(after),
         "max_error_rad": {"initial": before["max_error"].max(1),
@@ -244,8 +288,10 @@ def run(args) -> int:
                    "uncertainty": uncertainty.to_dict() if uncertainty else None},
         "initial_gains": report["initial_gains"],
         "evaluation": evaluation_summary,
-        "source": {"params": args.params, "model_params": args.model_params or args.params,
-                   "model_params_values": params_to_dict(model_p)},
+        "source": {"params": args.params,
+                   "params_sha256": file_sha256(args.params),
+                   **params_source_record(args.model_params or args.params, model_p,
+                                          file_bytes(args.model_params or args.params))},
     }
     write_json_atomic(args.out, to_jsonable(doc))
     summary = {k: v for k, v in report.items() if k != "history"}
@@ -257,9 +303,9 @@ def run(args) -> int:
     print(f"tuned ({optimizer}, {report['gradient_evaluations']} gradient / "
           f"{report['forward_evaluations']} forward evaluations, {report['wall_s']:.1f} s): "
           f"loss {report['initial_loss']:.4g} -> {report['loss']:.4g}")
-    print(f"  kp = {g['kp']}, kv = {g['kv']}, ki = {g['ki']}")
-    for T, b, a in zip(args.periods, rms(before), rms(after)):
-        print(f"  period {T:g} s: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
+    print(f"  {format_gains(g)}")
+    for label, b, a in zip(labels, rms(before), rms(after)):
+        print(f"  {label}: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
     print(f"  spectral radius {report['stability']['spectral_radius']}, gain margin "
           f"{report['stability']['gain_margin']}; wrote {args.out} and {out_dir}/")
     return 0

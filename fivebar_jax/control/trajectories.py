@@ -151,3 +151,72 @@ def check_trajectory(p: FiveBarParams, traj: Trajectory, margin=kin.DEFAULT_SING
     kin.check_configuration(p, traj.theta, margin)
     if not np.all(np.isfinite(np.asarray(traj.alpha))):
         raise kin.KinematicsError("reference has non-finite joint accelerations")
+
+
+TIME_LAWS = ("min_jerk", "trapezoidal")
+
+
+def trapezoidal(tau, accel_fraction=0.25):
+    """s, ds/dtau, d2s/dtau2 of the trapezoidal-velocity law on tau in [0, 1]: constant
+    acceleration over the first ``accel_fraction`` of the move, cruise, and the mirror
+    deceleration (0 < accel_fraction <= 0.5; 0.5 is the triangular profile). s(0) = 0,
+    s(1) = 1, at rest at both ends; the acceleration steps at the phase boundaries."""
+    f = accel_fraction
+    if isinstance(f, (int, float)) and not 0 < f <= 0.5:
+        raise ValueError(f"accel_fraction must be in (0, 0.5], got {f}")
+    tau = jnp.clip(tau, 0.0, 1.0)
+    peak = 1.0 / (1.0 - f)  # cruise speed ds/dtau: the area under the trapezoid is 1
+    acc = peak / f
+    rise = tau < f
+    fall = tau > 1.0 - f
+    u = 1.0 - tau
+    s = jnp.where(rise, 0.5 * acc * tau**2,
+                  jnp.where(fall, 1.0 - 0.5 * acc * u**2, 0.5 * acc * f**2 + peak * (tau - f)))
+    ds = jnp.where(rise, acc * tau, jnp.where(fall, acc * u, peak))
+    dds = jnp.where(rise, acc, jnp.where(fall, -acc, 0.0))
+    inside = (tau > 0.0) & (tau < 1.0)
+    return s, ds, jnp.where(inside, dds, 0.0)
+
+
+def time_law(name: str, tau, accel_fraction=0.25):
+    """s, ds/dtau, d2s/dtau2 of the named law (``TIME_LAWS``) on tau in [0, 1]."""
+    if name == "min_jerk":
+        return _min_jerk(tau)
+    if name == "trapezoidal":
+        return trapezoidal(tau, accel_fraction)
+    raise ValueError(f"unknown time law {name!r} (choose from {list(TIME_LAWS)})")
+
+
+def _through_waypoints(t, times, points, law, accel_fraction):
+    """Rest-to-rest straight segments between consecutive ``points`` (N, 2) reached at
+    ``times`` (N,) [s], each timed by ``law``; (value, rate, acceleration), each (T, 2)."""
+    times = np.asarray(times, dtype=float)
+    points = jnp.asarray(points)
+    k = jnp.clip(jnp.searchsorted(jnp.asarray(times), t, side="right") - 1, 0,
+                 len(times) - 2)
+    t0, t1 = jnp.asarray(times)[k], jnp.asarray(times)[k + 1]
+    length = t1 - t0
+    s, ds, dds = time_law(law, (t - t0) / length, accel_fraction)
+    d = points[k + 1] - points[k]
+    return (points[k] + s[..., None] * d, (ds / length)[..., None] * d,
+            (dds / length**2)[..., None] * d)
+
+
+def waypoints(p: FiveBarParams, t, times, points, law: str = "min_jerk",
+              space: str = "task", accel_fraction=0.25, mode=None) -> Trajectory:
+    """A pick-and-place style motion: from rest at each waypoint to rest at the next.
+
+    times (N,) [s], strictly increasing arrival times (N >= 2); points (N, 2): end-effector
+    points [m] (space="task", straight lines in the plane) or joint angles [rad]
+    (space="joint", straight lines in joint space); law: "min_jerk" (quintic) or
+    "trapezoidal" (``trapezoidal`` with ``accel_fraction``). Before the first and after the
+    last time the motion rests at the first and last point."""
+    times = np.asarray(times, dtype=float)
+    if times.ndim != 1 or len(times) < 2 or np.any(np.diff(times) <= 0):
+        raise ValueError("waypoint times must be a strictly increasing list of >= 2 values")
+    value, rate, acc = _through_waypoints(t, times, points, law, accel_fraction)
+    if space == "task":
+        return from_cartesian(p, t, value, rate, acc, mode)
+    if space == "joint":
+        return from_joint(p, t, value, rate, acc)
+    raise ValueError(f"space must be 'task' or 'joint', got {space!r}")

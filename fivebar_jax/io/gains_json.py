@@ -54,3 +54,92 @@ def recorded_controller(doc: dict):
     tuned for); defaults where it has none; ValueError on unknown or bad settings."""
     given = doc.get("controller")
     return ControllerConfig.from_dict(given if isinstance(given, dict) else {})
+
+
+BUILTIN_PARAMS = ("paper", "virtual")
+
+
+def params_source_record(spec, params, raw: bytes | None) -> dict:
+    """What the gains JSON records of the controller's model params: the spec given
+    (a path or a built-in name), its absolute path, the SHA-256 of the file's bytes (None for
+    a built-in) and the values (``params_to_dict``)."""
+    import hashlib
+    import os
+
+    from fivebar_jax.io.params_json import params_to_dict
+
+    builtin = spec in BUILTIN_PARAMS
+    return {"model_params": spec,
+            "model_params_path": None if builtin else os.path.abspath(spec),
+            "model_params_sha256": None if raw is None else hashlib.sha256(raw).hexdigest(),
+            "model_params_values": params_to_dict(params)}
+
+
+def tuned_params_spec(doc: dict):
+    """The params the gains were tuned with, as a command-line spec (an absolute path or a
+    built-in name), or None when the gains JSON does not record them."""
+    src = doc.get("source") if isinstance(doc.get("source"), dict) else {}
+    spec = src.get("model_params")
+    if spec in BUILTIN_PARAMS:
+        return spec
+    return src.get("model_params_path") or spec
+
+
+def check_params_match(doc: dict, params, raw: bytes | None, where: str) -> None:
+    """ValueError with the reason when ``params`` (read from ``where``; ``raw`` its bytes) are
+    not the controller model the gains JSON records (by SHA-256 of the file, else by value).
+    Nothing is checked when the gains JSON records no params (gains written by hand)."""
+    import hashlib
+
+    from fivebar_jax.io.params_json import params_to_dict
+
+    src = doc.get("source") if isinstance(doc.get("source"), dict) else {}
+    recorded_sha = src.get("model_params_sha256")
+    if raw is not None and recorded_sha and hashlib.sha256(raw).hexdigest() == recorded_sha:
+        return
+    values = src.get("model_params_values")
+    if not isinstance(values, dict):
+        if recorded_sha:
+            raise ValueError(f"{where} is not the params file the gains were tuned with "
+                             f"({src.get('model_params')}, sha256 {recorded_sha[:12]}...)")
+        return
+    given = params_to_dict(params)
+    for key in given:
+        a, b = given[key], values.get(key)
+        if isinstance(a, dict):
+            diff = [k for k in a if not np.array_equal(np.asarray(a[k]), np.asarray(
+                (b or {}).get(k)))]
+            if diff:
+                raise ValueError(f"{where}: {key}.{diff[0]} = {a[diff[0]]} differs from the "
+                                 f"{(b or {}).get(diff[0])} the gains were tuned with "
+                                 f"({src.get('model_params')}); tune again or give those params")
+        elif not np.array_equal(np.asarray(a, dtype=object if isinstance(a, str) else None),
+                                np.asarray(b, dtype=object if isinstance(b, str) else None)):
+            raise ValueError(f"{where}: {key} = {a} differs from the {b} the gains were tuned "
+                             f"with ({src.get('model_params')}); tune again or give those params")
+
+
+def file_bytes(spec) -> bytes | None:
+    """The bytes of a params file named on a command line (None for a built-in name)."""
+    if spec is None or spec in BUILTIN_PARAMS:
+        return None
+    with open(spec, "rb") as f:
+        return f.read()
+
+
+def file_sha256(spec) -> str | None:
+    import hashlib
+
+    raw = file_bytes(spec)
+    return None if raw is None else hashlib.sha256(raw).hexdigest()
+
+
+def format_number(x: float, digits: int = 5) -> str:
+    """x to ``digits`` significant digits, for people: 1e6 as 1e+06, not 999999.9999999995."""
+    return f"{float(x):.{digits}g}"
+
+
+def format_gains(g: dict, digits: int = 5) -> str:
+    """'kp = [a, b], kv = [...], ki = [...]' with each value to ``digits`` significant digits."""
+    return ", ".join(f"{k} = [" + ", ".join(format_number(v, digits) for v in g[k]) + "]"
+                     for k in ("kp", "kv", "ki"))
