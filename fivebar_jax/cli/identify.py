@@ -12,7 +12,11 @@ import os
 
 
 def add_arguments(p):
-    p.add_argument("logs", nargs="+", metavar="LOG", help="log CSV files (SI units)")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="log CSV files (SI units; docs/formats.md), fivebar-rt run logs, or "
+                        "ROS 2 bags (rosbag2 folders; need --mapping)")
+    p.add_argument("--mapping", help="YAML mapping of the bags' topics and fields to the log "
+                   "columns (`fivebar convert`); the converted logs go to OUT_logs/")
     p.add_argument("--out", required=True, help="params JSON to write")
     p.add_argument("--method", choices=("ls", "wls", "lmi", "oe"), default="lmi",
                    help="estimator (default %(default)s: physically consistent)")
@@ -24,12 +28,14 @@ def add_arguments(p):
                    "inertia (default: the paper's robot)")
     p.add_argument("--cutoff", type=float, default=None,
                    help="low-pass cut-off [Hz] (default: from the data)")
-    p.add_argument("--filter", choices=("butter", "savgol", "none"), default="butter")
+    p.add_argument("--filter", choices=("butter", "savgol", "none"), default="butter",
+                   help="zero-phase filter before differentiating (default %(default)s)")
     p.add_argument("--torque-timing", choices=("zoh", "sample"), default="zoh",
                    help="zoh: logged torque is a command held over the tick (default)")
     p.add_argument("--prior-weight", type=float, default=0.0,
                    help="regulariser toward the prior in every direction (poor excitation)")
-    p.add_argument("--oe-iterations", type=int, default=3)
+    p.add_argument("--oe-iterations", type=int, default=3,
+                   help="output-error refinement iterations (--method oe; default %(default)s)")
 
 
 def _paths(out):
@@ -45,6 +51,7 @@ def run(args) -> int:
     from fivebar_jax.progress import progress
     from fivebar_jax.io.summary_json import write_summary
     from fivebar_jax.identification.pipeline import identify
+    from fivebar_jax.io.rosbag import expand_bags, is_bag
 
     if os.path.isdir(args.out):
         raise ValueError(f"--out {args.out} is a folder; give the params JSON file to write")
@@ -52,17 +59,33 @@ def run(args) -> int:
         raise ValueError(f"--prior-weight must be >= 0, got {args.prior_weight}")
     prior = load_params(args.prior) if args.prior else None
     report_path, plot_dir = _paths(args.out)
-    params, report = identify(args.logs, method=args.method, holdout=args.holdout,
+    logs, holdout, bags = args.logs, args.holdout, []
+    if any(is_bag(p) for p in logs + holdout):
+        from fivebar_jax.model.params import FiveBarParams
+
+        units = prior or FiveBarParams.paper()
+        logs_dir = os.path.splitext(args.out)[0] + "_logs"
+        logs, bags = expand_bags(logs, args.mapping, units, logs_dir)
+        holdout, hold_bags = expand_bags(holdout, args.mapping, units, logs_dir)
+        bags += hold_bags
+    params, report = identify(logs, method=args.method, holdout=holdout,
                               out_dir=plot_dir, prior=prior, strict=args.strict,
                               cutoff_hz=args.cutoff, filter=args.filter,
                               torque_timing=args.torque_timing,
                               prior_weight=args.prior_weight,
                               oe_iterations=args.oe_iterations, progress=progress)
+    if bags:
+        report["bags"] = bags
     write_summary(report_path, report)
     save_params(params, args.out, extra={"source": "fivebar identify", "method": args.method,
-                                         "logs": [str(x) for x in args.logs],
+                                         "logs": [str(x) for x in logs],
                                          "report": report_path})
-    print(f"identified {report['n_base']} base parameters from {len(args.logs)} log(s), "
+    for b in bags:
+        delay = b["delay"]
+        print(f"converted {b['bag']}: {len(b['segments'])} segment(s) at {b['rate_hz']:.6g} Hz"
+              + (f", command-to-response delay {delay['delay_s'] * 1e3:.3g} ms" if delay
+                 else ""))
+    print(f"identified {report['n_base']} base parameters from {len(logs)} log(s), "
           f"method {args.method}, {report['equations']} equations, "
           f"cut-off {report['cutoff_hz']:.3g} Hz, condition number "
           f"{report['condition_number']:.4g}")
