@@ -217,3 +217,30 @@ def test_bag_without_mapping_is_refused(tmp_path, capsys):
     bag = _write_bag(tmp_path / "bag", "sqlite3", {"/joint_states": msgs})
     assert cli.main(["identify", str(bag), "--out", str(tmp_path / "p.json")]) == 2
     assert "a bag needs --mapping" in capsys.readouterr().err
+
+
+def test_runtime_log_goes_straight_back_into_identify(tmp_path):
+    """fivebar-rt's own log (run.csv + its run.json statistics as sidecar) is an identify
+    input as it is: an 8 s excitation played by the C runtime on its simulated robot (the gain
+    file's model: friction 0.020/0.024 N m s/rad, 0.040/0.035 N m) gives that friction back."""
+    from fivebar_jax.control import trajectories as tr
+    from fivebar_jax.export import gainfile as gfm
+    from fivebar_jax.export import runner
+    from fivebar_jax.identification import generate as gen
+    from fivebar_jax.io.params_json import save_params
+
+    valid = runner.runtime_source_dir() / "tests" / "data" / "valid_gains.toml"
+    gf = gfm.read_gain_file(valid)
+    traj, _ = gen.random_excitation(gf.params, tr.ticks(8.0, gf.config.rate_hz),
+                                    np.random.default_rng(0))
+    res = runner.run_simulated(valid, 8.0, tmp_path / "rt", out_dir=tmp_path / "run",
+                               reference=traj.reference, fast=True, realtime=False)
+    assert res["fault"] == "none"
+    save_params(gf.params, tmp_path / "prior.json")
+    out = tmp_path / "id" / "params.json"
+    assert cli.main(["identify", res["log"], "--prior", str(tmp_path / "prior.json"),
+                     "--out", str(out)]) == 0
+    got = json.loads(out.read_text())["actuators"]
+    for key in ("viscous", "coulomb"):
+        np.testing.assert_allclose(got[key], np.asarray(getattr(gf.params.actuators, key)),
+                                   rtol=0.01)
