@@ -28,6 +28,8 @@ COMMANDS = {
     "montecarlo": ("fivebar_jax.cli.montecarlo", "batched closed-loop Monte Carlo under plant uncertainty"),
     "export": ("fivebar_jax.cli.export", "write the gain file (+ C header, ROS 2 YAML) the robot loads"),
     "export-mjcf": ("fivebar_jax.cli.export_mjcf", "write the robot's MuJoCo model (MJCF)"),
+    "report": ("fivebar_jax.cli.report",
+               "one self-contained HTML report (+ animation) of a run folder"),
 }
 
 

@@ -10,6 +10,7 @@ logs -> params -> gains -> report/export:
   4. montecarlo ``fivebar montecarlo`` of the tuned gains under parameter uncertainty
   5. export     ``fivebar export``: the gain file the C runtime loads
   6. runtime    build ``fivebar-rt`` with CMake and run its 1 kHz loop on the simulated robot
+  7. report     ``fivebar report``: OUT/report.html (self-contained) and the animation
 
 Everything goes under OUT/ (one folder per stage) and OUT/pipeline.json sums it up.
 """
@@ -66,7 +67,7 @@ def run(args) -> int:
     out = os.path.abspath(args.out)
     d = {name: os.path.join(out, name) for name in
          ("logs", "identify", "tune", "montecarlo", "export", "runtime")}
-    timings, n = {}, 6
+    timings, n = {}, 7
 
     t0 = _stage(1, n, f"simulate {args.runs} logged runs x {args.duration:g} s of the virtual "
                       "robot")
@@ -115,6 +116,10 @@ def run(args) -> int:
         "runtime": {k: rt.get(k) for k in ("tracking", "loop", "fault", "ticks_run", "log")},
     }
     write_summary(os.path.join(out, "pipeline.json"), summary)
+
+    t0 = _stage(7, n, "one report: HTML with every stage's numbers, figures and hashes")
+    _cli(["report", out])
+    timings["report"] = time.perf_counter() - t0
     total = sum(timings.values())
     print(f"\npipeline done in {total:.0f} s; summary in {out}/pipeline.json")
     return 0
