@@ -17,7 +17,8 @@ def add_arguments(p):
                    "datasheet armature)")
     p.add_argument("--duration", type=float, default=8.0, help="length of the reference [s]")
     p.add_argument("--rate", type=float, default=1000.0, help="sample rate [Hz]")
-    p.add_argument("--harmonics", type=int, default=5)
+    p.add_argument("--harmonics", type=int, default=5,
+                   help="Fourier harmonics per joint (default %(default)s)")
     p.add_argument("--base-frequency", type=float, default=0.25, help="[Hz]")
     p.add_argument("--amplitude", type=float, default=0.35,
                    help="joint excursion of the initial guess [rad]")
@@ -25,8 +26,10 @@ def add_arguments(p):
                    help="largest |tau| allowed, as a fraction of the limit")
     p.add_argument("--margin", type=float, default=0.15,
                    help="smallest singularity measure allowed")
-    p.add_argument("--iterations", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iterations", type=int, default=300,
+                   help="optimiser iterations (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the initial guess (default %(default)s)")
 
 
 def run(args) -> int:

@@ -17,6 +17,7 @@ import sys
 COMMANDS = {
     "pipeline": ("fivebar_jax.cli.pipeline",
                  "the whole job on the built-in virtual robot"),
+    "params": ("fivebar_jax.cli.params", "a params JSON template for your robot's geometry"),
     "simulate": ("fivebar_jax.cli.simulate",
                  "closed-loop CTC simulation; writes a log CSV, plots and a JSON summary"),
     "convert": ("fivebar_jax.cli.convert", "a ROS 2 bag (MCAP or sqlite3) to the log CSV"),
@@ -45,7 +46,10 @@ def _user_errors():
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fivebar_jax import __version__
+
     parser = argparse.ArgumentParser(prog="fivebar", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"fivebar {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module, help_) in COMMANDS.items():

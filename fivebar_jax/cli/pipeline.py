@@ -30,7 +30,8 @@ def add_arguments(p):
     p.add_argument("--tune-steps", type=int, default=15, help="tuning iterations (default 15)")
     p.add_argument("--runtime-seconds", type=float, default=10.0,
                    help="how long the C runtime's loop runs on the simulated robot [s]")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the simulated logs, tuning and Monte Carlo (default 0)")
 
 
 def _stage(k, n, title):

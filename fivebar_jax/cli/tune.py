@@ -30,7 +30,7 @@ def add_arguments(p):
     p.add_argument("--plots", help="folder for plots and summary.json "
                    "(default: OUT without .json, plus _tune)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam", "lbfgs"),
-                   default="gauss-newton")
+                   default="gauss-newton", help="optimiser (default %(default)s)")
     p.add_argument("--steps", type=int, default=15,
                    help="iterations (gauss-newton: Jacobians) (default %(default)s)")
     p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate")
@@ -65,18 +65,31 @@ def add_arguments(p):
                    help="largest ki / (kv kp) (shifted by the decay margin), in (0, 1)")
     p.add_argument("--min-decay-rate", type=float, default=None,
                    help="slowest allowed discrete mode [1/s] (default 0.01)")
-    p.add_argument("--w-tracking", type=float, default=1.0)
-    p.add_argument("--w-effort", type=float, default=0.1)
-    p.add_argument("--w-saturation", type=float, default=100.0)
-    p.add_argument("--w-integrator", type=float, default=0.01)
-    p.add_argument("--error", choices=("joint", "end_effector"), default="joint")
+    p.add_argument("--w-tracking", type=float, default=1.0,
+                   help="weight of the tracking error [per encoder count^2] "
+                        "(default %(default)s)")
+    p.add_argument("--w-effort", type=float, default=0.1,
+                   help="weight of (torque / limit)^2 (default %(default)s)")
+    p.add_argument("--w-saturation", type=float, default=100.0,
+                   help="weight of the torque beyond the limit (default %(default)s)")
+    p.add_argument("--w-integrator", type=float, default=0.01,
+                   help="weight of (integral state / its limit)^2 (default %(default)s)")
+    p.add_argument("--error", choices=("joint", "end_effector"), default="joint",
+                   help="tracking error of the joints or the end effector's path "
+                        "(default %(default)s)")
     p.add_argument("--samples", type=int, default=0,
                    help="robust tuning: plants sampled around --params (0: nominal only)")
     p.add_argument("--uncertainty", help="JSON of montecarlo.Uncertainty fields for --samples")
-    p.add_argument("--risk", choices=("mean", "cvar"), default="mean")
-    p.add_argument("--cvar-alpha", type=float, default=0.8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    p.add_argument("--risk", choices=("mean", "cvar"), default="mean",
+                   help="robust cost over the sampled plants: mean or CVaR "
+                        "(default %(default)s)")
+    p.add_argument("--cvar-alpha", type=float, default=0.8,
+                   help="CVaR level: the mean of the worst (1 - alpha) of the plants "
+                        "(default %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the sampled plants (default %(default)s)")
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
+                   help="plant integrator (default %(default)s)")
     p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
 
 
