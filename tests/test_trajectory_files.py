@@ -172,3 +172,39 @@ def test_task_space_file_tuned_exported_and_played_by_the_runtime(tmp_path):
     err = np.abs(np.column_stack([log["theta2_ref"] - true["theta2"],
                                   log["theta5_ref"] - true["theta5"]]))
     assert err.max() < 2e-3  # the plant follows the file (tuned gains, quantised encoder)
+
+
+def _pick(tmp_path):
+    return _write(tmp_path / "pick.csv", ("t", "x", "y"),
+                  [(0, 0.06, 0.33), (0.6, 0.10, 0.37), (1.0, 0.10, 0.37)],
+                  "# law: trapezoidal\n")
+
+
+def test_montecarlo_runs_the_file(tmp_path):
+    from fivebar_jax.control.ctc import ControllerConfig, Gains
+
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({**Gains.paper_hardware().to_dict(),
+                                 "controller": ControllerConfig().to_dict()}))
+    path = _pick(tmp_path)
+    out = tmp_path / "mc"
+    assert cli.main(["montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "8",
+                     "--traces", "4", "--trajectory", str(path), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["settings"]["ticks"] == 1001  # the file's 1 s at 1 kHz, both ends
+    assert summary["trajectory"]["sha256"] == tc.read_trajectory_file(path).sha256
+
+
+def test_sweep_tunes_on_and_evaluates_the_file(tmp_path):
+    path = _pick(tmp_path)
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "--params", "virtual", "--out", str(out), "--trajectory",
+                     str(path), "--effort-weights", "0.1", "--steps", "1", "--periods", "4",
+                     "--eval-duration", "2"]) == 0
+    import csv
+
+    with open(out / "sweep.csv") as f:
+        mine = list(csv.DictReader(f))
+    on_file = [r for r in mine if r["trajectory"] == "pick.csv"]
+    assert len(on_file) == 2  # paper-hardware and the one tuned set
+    assert all(float(r["rms_error_rad"]) > 0 for r in on_file)

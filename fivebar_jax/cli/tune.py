@@ -114,9 +114,13 @@ def plot_loss(path, history, title):
     from fivebar_jax.plots.figure import plt, save_figure
 
     loss = np.array([h["loss"] for h in history], dtype=float)
-    loss[~np.isfinite(loss)] = np.nan
+    # steps the optimiser tried outside the stable region carry a penalty, not a loss
+    rejected = ~np.isfinite(loss) | ~np.array([h.get("stable", True) for h in history])
+    loss[rejected] = np.nan
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.semilogy(loss, ".", ms=3, color="0.6", label="evaluated")
+    ax.semilogy(loss, ".", ms=3, color="0.6",
+                label="evaluated" + (f" ({int(rejected.sum())} rejected steps not shown)"
+                                     if rejected.any() else ""))
     ax.semilogy(np.fmin.accumulate(np.where(np.isnan(loss), np.inf, loss)), "C0",
                 label="best so far")
     ax.set(xlabel="cost evaluation", ylabel="loss", title=title)
