@@ -24,6 +24,8 @@ import os
 
 import numpy as np
 
+STAGE_ORDER = ("pipeline", "logs", "simulate", "identify", "excitation", "tune", "sweep",
+               "montecarlo", "export", "runtime")  # the pipeline's data flow
 MAX_LIST = 8  # longer numeric lists are summarised, not listed
 MAX_TEXT = 160
 SKIP_KEYS = {"rows", "loss_history", "history", "samples", "abs_error", "t", "base_combinations",
@@ -148,10 +150,11 @@ def _warnings(kind, rel, d) -> list:
     if stats and stats.get("failure_rate"):
         w.append(f"{rel}: Monte Carlo failure rate {100 * stats['failure_rate']:.3g} %")
     ev = d.get("evaluation") if isinstance(d.get("evaluation"), dict) else None
-    if ev:
+    if ev and kind != "gains":  # (the gains JSON repeats tune's summary)
         sat = (ev.get("saturated_ticks") or {}).get("tuned")
         if _numeric_list(sat) and max(sat) > 0:
-            w.append(f"{rel}: the tuned gains saturate the torque ({int(max(sat))} ticks)")
+            w.append(f"{rel}: the tuned gains saturate the torque (at most {int(max(sat))} "
+                     "tick(s) per reference)")
     for key in ("warnings",):
         if isinstance(d.get(key), list):
             w += [f"{rel}: {x}" for x in d[key]]
@@ -195,8 +198,21 @@ def collect_run(run_dir) -> dict:
             sections.append({"kind": kind, "file": rel, "folder": folder,
                              "numbers": flatten(d)})
             warnings += _warnings(kind, rel, d)
+    def order(sec):
+        top = sec["file"].split(os.sep)[0] if os.sep in sec["file"] else sec["kind"]
+        return (STAGE_ORDER.index(top) if top in STAGE_ORDER else len(STAGE_ORDER),
+                sec["file"])
+
+    sections.sort(key=order)
     for s in sections:  # each folder's figures go with its first section
         s["figures"] = figures_by_dir.pop(s["folder"], [])
+        top = s["file"].split(os.sep)[0]
+        if s["kind"] == "summary" and os.sep in s["file"]:
+            s["kind"] = top
+    for folder in sorted(figures_by_dir):  # e.g. identify/params_plots/: to identify
+        owner = [s for s in sections if folder.startswith(s["folder"] + os.sep)]
+        if owner:
+            max(owner, key=lambda s: len(s["folder"]))["figures"] += figures_by_dir.pop(folder)
     loose = [p for v in figures_by_dir.values() for p in v]
     if loose:
         sections.append({"kind": "figures", "file": "(figures)", "folder": run_dir,
