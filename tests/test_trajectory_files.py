@@ -208,3 +208,27 @@ def test_sweep_tunes_on_and_evaluates_the_file(tmp_path):
     on_file = [r for r in mine if r["trajectory"] == "pick.csv"]
     assert len(on_file) == 2  # paper-hardware and the one tuned set
     assert all(float(r["rms_error_rad"]) > 0 for r in on_file)
+
+
+def test_export_defaults_to_the_training_trajectory(tmp_path, capsys):
+    from fivebar_jax.control.ctc import ControllerConfig, Gains
+    from fivebar_jax.export import runner
+    from fivebar_jax.io import gains_json
+
+    path = _pick(tmp_path)
+    doc = {**Gains.paper_hardware().to_dict(), "controller": ControllerConfig().to_dict(),
+           "trajectories": {"kind": "files",
+                            "files": [tc.read_trajectory_file(path).describe()]},
+           "source": gains_json.params_source_record("virtual", P, None)}
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps(doc))
+    out = tmp_path / "a" / "robot.toml"
+    assert cli.main(["export", "--gains", str(gains), "--out", str(out)]) == 0
+    assert "(the gains' training trajectory)" in capsys.readouterr().out
+    ref = runner.read_csv(tmp_path / "a" / "robot_reference.csv")
+    assert len(ref["t"]) == 1001
+    path.write_text(path.read_text().replace("0.37", "0.36"))  # edited after tuning
+    out = tmp_path / "b" / "robot.toml"
+    assert cli.main(["export", "--gains", str(gains), "--out", str(out)]) == 2
+    assert "changed since tuning" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()

@@ -39,7 +39,8 @@ def add_arguments(p):
     p.add_argument("--summary", help="JSON summary (default: OUT without suffix + _summary.json)")
     p.add_argument("--trajectory", metavar="FILE",
                    help="also write the reference the runtime plays (OUT without suffix + "
-                        "_reference.csv) from a " + FILE_HELP)
+                        "_reference.csv) from a " + FILE_HELP + "; default: the first "
+                        "training file the gains JSON records, if any")
     add_controller_arguments(p, "the gains JSON's controller section (what `fivebar tune` "
                                 "tuned for), else " + RUNTIME_DEFAULTS)
     p.add_argument("--max-velocity", type=float, nargs=2, metavar=("W2", "W5"),
@@ -69,6 +70,7 @@ def run(args) -> int:
         check_params_match,
         format_gains,
         load_gains_and_bytes,
+        recorded_trajectory,
         tuned_params_spec,
     )
     from fivebar_jax.io.params_json import load_params_and_bytes, params_to_dict, resolve_params
@@ -99,10 +101,11 @@ def run(args) -> int:
     header = gfm.render_c_header(gf) if args.header else None
     ros = gfm.render_ros2_yaml(gf) if args.ros2_yaml else None
     reference_path, reference, trajectory_info = None, None, None
-    if args.trajectory:
+    trajectory = args.trajectory or recorded_trajectory(gains_doc, args.gains)
+    if trajectory:
         from fivebar_jax.cli.trajectory_options import load_files
 
-        trajs, infos = load_files([args.trajectory], gf.params, config.rate_hz, limits=limits)
+        trajs, infos = load_files([trajectory], gf.params, config.rate_hz, limits=limits)
         reference = reference_csv_text(trajs[0].reference, config.rate_hz)
         trajectory_info = infos[0]
         reference_path = os.path.splitext(args.out)[0] + "_reference.csv"
@@ -136,6 +139,8 @@ def run(args) -> int:
           f"{config.velocity_cutoff_hz or 'none'}, delay {config.delay_ticks}; torque limit "
           f"{summary['torque_limit']} N m; summary {summary_path}")
     if reference_path:
+        print(f"  reference {trajectory}" + ("" if args.trajectory else
+                                             " (the gains' training trajectory)"))
         print(f"  the runtime plays it with: fivebar-rt run --gains {args.out} "
               f"--reference {reference_path}")
     return 0

@@ -143,3 +143,24 @@ def format_gains(g: dict, digits: int = 5) -> str:
     """'kp = [a, b], kv = [...], ki = [...]' with each value to ``digits`` significant digits."""
     return ", ".join(f"{k} = [" + ", ".join(format_number(v, digits) for v in g[k]) + "]"
                      for k in ("kp", "kv", "ki"))
+
+
+def recorded_trajectory(doc: dict, where: str = "gains JSON"):
+    """The first training trajectory file the gains JSON records (``fivebar tune
+    --trajectory``), or None (tuned on circles). ValueError when that file is gone or its
+    bytes changed since tuning (its SHA-256 is recorded)."""
+    import hashlib
+    import os
+
+    record = doc.get("trajectories") if isinstance(doc.get("trajectories"), dict) else {}
+    files = record.get("files") if record.get("kind") == "files" else None
+    if not files:
+        return None
+    path, sha = files[0].get("abs_path") or files[0].get("path"), files[0].get("sha256")
+    if not path or not os.path.exists(path):
+        raise ValueError(f"{where}: the training trajectory {path} is gone; give --trajectory")
+    with open(path, "rb") as f:
+        if sha and hashlib.sha256(f.read()).hexdigest() != sha:
+            raise ValueError(f"{where}: the training trajectory {path} changed since tuning "
+                             "(sha256 differs); give --trajectory to export it anyway")
+    return path

@@ -81,7 +81,10 @@ class TrajectoryFile:
 
     def describe(self) -> dict:
         """What the file is, for summaries and the gains JSON."""
-        return {"path": self.path, "sha256": self.sha256, "space": self.space,
+        import os
+
+        return {"path": self.path, "abs_path": os.path.abspath(self.path),
+                "sha256": self.sha256, "space": self.space,
                 "kind": self.kind, "law": self.law, "rows": int(len(self.t)),
                 "duration_s": self.duration}
 
