@@ -19,7 +19,6 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from fivebar_jax.cli import main as cli
-from fivebar_jax.io import rosbag as rb
 from fivebar_jax.model.params import FiveBarParams
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
