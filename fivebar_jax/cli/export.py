@@ -31,10 +31,13 @@ from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 
 def add_arguments(p):
+    from fivebar_jax.spec.layout import GAIN_FILE
+    from fivebar_jax.spec.limits import default_limits
+
     p.add_argument("--params", help="params JSON (what `fivebar identify` writes; default: the "
                    "one the gains JSON records; a different one is refused)")
     p.add_argument("--gains", required=True, help="gains JSON with kp, kv, ki (`fivebar tune`)")
-    p.add_argument("--out", required=True, help="gain file to write (TOML, fivebar-gains/1)")
+    p.add_argument("--out", required=True, help=f"gain file to write (TOML, {GAIN_FILE.schema})")
     p.add_argument("--header", help="also write a C header with the values as static data")
     p.add_argument("--ros2-yaml", help="also write a ros2_control-style parameter YAML")
     p.add_argument("--summary", help="JSON summary (default: OUT without suffix + _summary.json)")
@@ -47,7 +50,8 @@ def add_arguments(p):
     p.add_argument("--max-velocity", type=float, nargs=2, metavar=("W2", "W5"),
                    help="safety monitor: raw encoder velocity limit [rad/s] (default: rating)")
     p.add_argument("--singularity-margin", type=float,
-                   help="safety monitor: |sin| singularity measure limit (default 0.05)")
+                   help="safety monitor: |sin| singularity measure limit (default "
+                        f"{default_limits()['singularity_margin']:g})")
     p.add_argument("--robot-name", default="fivebar",
                    help="the robot's name in the file's identity (fivebar-rt --robot checks it)")
 
