@@ -76,7 +76,7 @@ def robots() -> dict:
 def mujoco_robot(params, nthread=1):
     """The MuJoCo C plant of ``params`` (0.1 ms RK4), behind the latency of its drive."""
     plant = MuJoCoCPlant.create(params, timestep=1e-4, integrator="RK4", nthread=nthread)
-    return LatencyPlant(plant, float(np.asarray(params.drive.latency)))
+    return LatencyPlant.fixed(plant, float(np.asarray(params.drive.latency)))
 
 
 def evaluate(plant, model, gains, config, periods, duration):

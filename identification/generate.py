@@ -153,13 +153,15 @@ def simulate_log(plant, model: FiveBarParams, gains: Gains, config: ControllerCo
 def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, seed: int = 0,
                   rate_hz: float = 1000.0, torque_noise: float = TORQUE_NOISE,
                   model: FiveBarParams | None = None, gains: Gains | None = None,
-                  config: ControllerConfig | None = None, progress=None) -> list:
+                  config: ControllerConfig | None = None, excitation: dict | None = None,
+                  progress=None) -> list:
     """Write ``n_runs`` logs ``run_{k}.csv`` (+ sidecar ``run_{k}.json``) of ``duration`` s
     at ``rate_hz`` into ``out_dir``, and ``truth.json`` (the plant's params, if it has them).
 
     plant: any pytree plant (default ``default_plant()``: the hidden robot, analytic);
     model/gains/config: the controller (default ``cad_prior()``, ``default_gains()``,
-    ``default_config()``). Returns the CSV paths.
+    ``default_config()``); excitation: keyword arguments of ``random_excitation`` (e.g.
+    base_frequency, amplitude). Returns the CSV paths.
     """
     plant = default_plant() if plant is None else plant
     model = cad_prior() if model is None else model
@@ -171,7 +173,7 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
     paths = []
     runs = range(n_runs) if progress is None else progress(range(n_runs), desc="generate")
     for k in runs:
-        traj, (theta0, a, b) = random_excitation(model, t, rng)
+        traj, (theta0, a, b) = random_excitation(model, t, rng, **(excitation or {}))
         cols, _ = simulate_log(plant, model, gains, config, traj, torque_noise, rng)
         meta = {
             "source": "fivebar_jax.identification.generate", "rate_hz": rate_hz,
@@ -180,7 +182,8 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
             "controller": config.to_dict(),
             "model_params": params_to_dict(model),
             "excitation": {"theta0": list(map(float, theta0)), "a": a.tolist(),
-                           "b": b.tolist(), "base_frequency": 0.25},
+                           "b": b.tolist(),
+                   "base_frequency": (excitation or {}).get("base_frequency", 0.25)},
             "torque_noise_std": torque_noise, "seed": seed, "run": k,
         }
         path = os.path.join(out_dir, f"run_{k}.csv")

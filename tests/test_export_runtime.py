@@ -7,6 +7,7 @@ build, and a bounded fuzzing run of the loader.
 The runtime is built once per module (Release) into a temporary folder."""
 
 import json
+import pathlib
 import re
 import shutil
 import subprocess
@@ -167,7 +168,7 @@ def _jax_step(p, g, cfg, rows):
 @pytest.mark.parametrize("config", [
     dict(),                                                     # the robot's default
     dict(velocity_cutoff_hz=80.0, delay_ticks=1, integral_limit=0.02),
-    dict(quantize=False, saturate=False),
+    dict(quantize=False),  # saturate = false is refused by both validators (FB_ERR_SATURATION_OFF)
 ])
 def test_controller_tick_equals_jax_in_every_branch(build, tmp_path, config):
     _, rt = build
@@ -391,23 +392,111 @@ def test_safe_state_on_lost_encoder(build, tmp_path):
     assert res["fault_tick"] == 500 and res["ticks_run"] == 501
     log = runner.read_csv(res["log"])
     assert log["tau2"][-1] == 0 and log["tau5"][-1] == 0 and log["tau2"][-2] != 0
-    assert "safe state" in res["stderr"]
+    assert "fault at tick 500: encoder_lost" in res["stderr"]
 
 
-def test_runtime_refuses_each_corpus_file_with_its_code(build):
+def _c_check(rt, path):
+    name = pathlib.Path(path).name
+    flag = ("--plant" if name.startswith("plant_") else "--robot" if name.startswith("robot_")
+            else "--gains")
+    proc = subprocess.run([str(rt), "check", flag, str(path)], capture_output=True, text=True,
+                          timeout=10)
+    code = proc.stdout.split(":")[0].strip()
+    assert proc.returncode == gfm.ERROR_CODES[code], (name, proc.stdout)
+    return code
+
+
+def test_runtime_and_python_give_each_corpus_file_its_code(build):
+    """fivebar-rt check (C) and the reader `fivebar export` validates with (Python) give every
+    file of the corpus (hundreds: the grammar's cases, one per key, defect and rule of the
+    spec) the code of its manifest: the two cannot disagree on a file."""
     _, rt = build
     expected = dict(line.split() for line in open(CORPUS / "EXPECTED")
                     if line.strip() and not line.startswith("#"))
+    assert len(expected) >= 300
+    disagree = {}
     for name, code in expected.items():
-        flag = "--plant" if name.startswith("plant_") else "--gains"
-        proc = subprocess.run([str(rt), "check", flag, str(CORPUS / name)], capture_output=True,
-                              text=True, timeout=10)
-        assert proc.returncode == gfm.ERROR_CODES[code], (name, proc.stdout)
-        assert proc.stdout.startswith(code), (name, proc.stdout)
+        c, py = _c_check(rt, CORPUS / name), _python_code(CORPUS / name)
+        if not c == py == code:
+            disagree[name] = (code, c, py)
+    assert not disagree
     # and a refusal as the runner reports it
     with pytest.raises(gfm.GainFileError) as info:
-        runner.eval_torques(rt, CORPUS / "unstable_gains.toml", np.zeros((1, 12)))
+        runner.eval_torques(rt, CORPUS / "rule.unstable_gains.toml", np.zeros((1, 12)))
     assert info.value.code == "FB_ERR_UNSTABLE_GAINS"
+
+
+def _python_code(path):
+    name = pathlib.Path(path).name
+    reader = (gfm.read_plant_file if name.startswith("plant_") else
+              gfm.read_robot_file if name.startswith("robot_") else gfm.read_gain_file)
+    try:
+        reader(path)
+        return "FB_OK"
+    except gfm.GainFileError as exc:
+        return exc.code
+
+
+def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
+    """The C rule (roots of the characteristic polynomial, an independent derivation of the
+    poles) against the Python one (eigenvalues of closed_loop_matrix, stability.joints_stable)
+    on 20,000 random gain sets, rates, filters and delays spread across the boundary."""
+    from fivebar_jax.control import stability
+
+    _, rt = build
+    rng = np.random.default_rng(19)
+    n = 20_000
+    rate = rng.choice([100.0, 250.0, 500.0, 1000.0, 2000.0, 4000.0], n)
+    kv = 10.0 ** rng.uniform(0, 4.5, n)
+    kp = 10.0 ** rng.uniform(0, 7, n)
+    ki = np.where(rng.random(n) < 0.2, 0.0, kv * kp * 10.0 ** rng.uniform(-6, 0, n))
+    cutoff = np.where(rng.random(n) < 0.5, 0.0, 10.0 ** rng.uniform(1, 3.3, n))
+    delay = rng.integers(0, 2, n).astype(float)
+    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay])
+    text = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks\n" + "\n".join(
+        ",".join(repr(float(x)) for x in r) for r in rows) + "\n"
+    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
+                          timeout=60, check=True)
+    c = np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
+    py, margin = np.zeros(n, bool), np.zeros(n)
+    for i in range(n):
+        cfg = ctl.ControllerConfig(rate_hz=rate[i], velocity_cutoff_hz=cutoff[i] or None,
+                                   delay_ticks=int(delay[i]))
+        g = ctl.Gains(kp=np.full(2, kp[i]), kv=np.full(2, kv[i]), ki=np.full(2, ki[i]))
+        py[i] = stability.joints_stable(g, cfg)[0] and ki[i] < kv[i] * kp[i]
+        margin[i] = abs(stability.spectral_radius(g, cfg)[0] / stability.max_spectral_radius(cfg)
+                        - 1.0)
+    assert 0.2 < py.mean() < 0.8  # both outcomes, many times
+    # the two derivations give the slow poles to ~1e-10: rows within 1e-8 of the bound are
+    # not a disagreement of the rules
+    clear = margin > 1e-8
+    assert clear.mean() > 0.999
+    assert np.array_equal(c[clear], py[clear]), np.flatnonzero(c[clear] != py[clear])[:10]
+
+
+def test_runtime_checks_the_robot_and_refuses_fifos(build, tmp_path):
+    import os
+
+    _, rt = build
+    robot = tmp_path / "robot.toml"
+    gf = gfm.read_gain_file(VALID)
+    gfm.write_robot_file(robot, gf.params, name=gf.robot_name)
+    run = lambda *a: subprocess.run([str(rt), *a], capture_output=True, text=True,  # noqa
+                                    timeout=10)
+    assert run("check", "--gains", str(VALID), "--robot", str(robot)).returncode == 0
+    gfm.write_robot_file(robot, gf.params, name="another-robot")
+    proc = run("check", "--gains", str(VALID), "--robot", str(robot))
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_WRONG_ROBOT"], proc.stdout
+    proc = run("run", "--gains", str(VALID), "--robot", str(robot), "--fast", "--duration", "0.1")
+    assert proc.returncode == 2 and "FB_ERR_WRONG_ROBOT" in proc.stderr
+    proc = run("run", "--gains", str(VALID), "--backend", "epos2", "--duration", "0.1")
+    assert proc.returncode == 2 and "--robot" in proc.stderr
+    fifo = tmp_path / "gains.toml"
+    os.mkfifo(fifo)
+    proc = run("check", "--gains", str(fifo))  # no writer: a blocking open would hang here
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_NOT_REGULAR_FILE"], proc.stdout
+    proc = run("check", "--gains", str(tmp_path))
+    assert proc.returncode == gfm.ERROR_CODES["FB_ERR_NOT_REGULAR_FILE"], proc.stdout
 
 
 def test_generated_c_header_compiles_and_equals_the_file(build, tmp_path, gain_file):
@@ -467,31 +556,272 @@ def test_ctest_clean_under_address_and_undefined_sanitizers(sanitized_build, gai
     assert np.all(np.isfinite(out))
 
 
-def test_fuzz_the_loader_for_20_seconds(sanitized_build, tmp_path_factory, record_property):
-    """libFuzzer (clang) when available, else the random-mutation driver; both under ASan +
-    UBSan, seeded with the corpus. Any crash, sanitizer report or broken invariant fails."""
-    seeds = tmp_path_factory.mktemp("fuzz-corpus")
+def test_random_mutation_smoke_of_the_loader(sanitized_build, tmp_path_factory):
+    """Not fuzzing (no coverage feedback): the self-contained random-mutation driver under
+    ASan + UBSan for 10 s, seeded with the corpus, so that a build without clang still runs
+    the loader on many malformed inputs. The fuzz tests below are the libFuzzer runs."""
+    seeds = tmp_path_factory.mktemp("smoke-corpus")
     for f in CORPUS.glob("*.toml"):
         shutil.copy(f, seeds)
-    cmd = None
-    if shutil.which("clang"):
+    proc = subprocess.run([str(sanitized_build / "fuzz_loader_random"), "-seconds=10",
+                           str(seeds)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert int(re.search(r"Done (\d+) runs", proc.stdout).group(1)) > 1000
+
+
+@pytest.fixture(scope="module")
+def libfuzzer_build(tmp_path_factory):
+    """The libFuzzer targets (clang + its runtime, libclang-rt-*-dev on Debian). Without them
+    the fuzz tests do not pass silently: they fail when FIVEBAR_REQUIRE_LIBFUZZER=1 (.ci/run
+    sets it), else they are skipped with a warning that says the real fuzzer did not run."""
+    import os
+    import warnings
+
+    why = None
+    if not shutil.which("clang"):
+        why = "clang not found"
+    else:
         d = tmp_path_factory.mktemp("rt-fuzz")
         try:
             runner.build_runtime(d, fuzz=True, compiler="clang")
-            # libFuzzer's RSS limit reads getrusage's peak RSS, which on Linux starts at this
-            # (pytest, JAX) process's peak when spawned from it: a per-malloc limit instead
-            cmd = [str(d / "fuzz_loader"), "-max_total_time=20", "-max_len=70000",
-                   "-rss_limit_mb=0", "-malloc_limit_mb=512", f"-artifact_prefix={d}/",
-                   f"-dict={SRC / 'fuzz' / 'gainfile.dict'}", "-print_final_stats=1", str(seeds)]
-            engine = "libFuzzer"
-        except runner.RuntimeBuildError as exc:  # clang without its runtime (libclang-rt-*-dev)
-            print(f"\nno libFuzzer build ({str(exc).splitlines()[0]}); random driver instead")
-    if cmd is None:
-        cmd = [str(sanitized_build / "fuzz_loader_random"), "-seconds=20", str(seeds)]
-        engine = "random-mutation driver"
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+            return d
+        except runner.RuntimeBuildError as exc:
+            why = f"the libFuzzer build failed ({str(exc).splitlines()[0]})"
+    message = (f"THE REAL FUZZER DID NOT RUN: {why}; install clang and libclang-rt-14-dev "
+               "(.ci/run does)")
+    if os.environ.get("FIVEBAR_REQUIRE_LIBFUZZER") == "1":
+        pytest.fail(message)
+    warnings.warn(message)
+    pytest.skip(message)
+
+
+def _libfuzzer(build_dir, target, seeds, seconds, record_property, extra=()):
+    # libFuzzer's RSS limit reads getrusage's peak RSS, which on Linux starts at this (pytest,
+    # JAX) process's peak when spawned from it: a per-malloc limit instead
+    cmd = [str(build_dir / target), f"-max_total_time={seconds}", "-max_len=70000",
+           "-rss_limit_mb=0", "-malloc_limit_mb=512", f"-artifact_prefix={build_dir}/",
+           "-print_final_stats=1", *extra, str(seeds)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 120)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     runs = int(re.search(r"Done (\d+) runs", proc.stdout + proc.stderr).group(1))
     assert runs > 10_000
-    record_property("fuzz_executions", runs)
-    print(f"\nfuzzed the loader with {engine}: {runs} executions in 20 s, no crash")
+    record_property(f"{target}_executions", runs)
+    print(f"\nlibFuzzer {target}: {runs} executions in {seconds} s, no crash")
+
+
+def test_fuzz_the_loader_with_libfuzzer(libfuzzer_build, tmp_path_factory, record_property):
+    """libFuzzer + ASan + UBSan on fb_parse_gain_file / fb_parse_plant_file for 30 s, seeded
+    with the corpus, with the dictionary generated from the spec."""
+    seeds = tmp_path_factory.mktemp("fuzz-corpus")
+    for f in CORPUS.glob("*.toml"):
+        shutil.copy(f, seeds)
+    _libfuzzer(libfuzzer_build, "fuzz_loader", seeds, 30, record_property,
+               [f"-dict={SRC / 'fuzz' / 'gainfile.dict'}"])
+
+
+def test_fuzz_eval_csv_with_libfuzzer(libfuzzer_build, tmp_path_factory, record_property):
+    """libFuzzer + ASan + UBSan on eval's CSV rows and the torque they give, 30 s."""
+    seeds = tmp_path_factory.mktemp("fuzz-eval")
+    for f in (SRC / "fuzz" / "seeds_eval").iterdir():
+        shutil.copy(f, seeds)
+    _libfuzzer(libfuzzer_build, "fuzz_eval_csv", seeds, 30, record_property)
+
+
+# ---- the runtime's monitors, each with its fault injected in the simulated robot ------------
+
+def _inject(build, tmp_path, *args, duration=4.0):
+    d, _ = build
+    res = runner.run_simulated(VALID, duration, d, out_dir=tmp_path, fast=True,
+                               extra_args=list(args))
+    log, truth = runner.read_csv(res["log"]), runner.read_csv(res["truth"])
+    return res, log, truth
+
+
+def _tau(log):
+    return np.column_stack([log["tau2"], log["tau5"]])
+
+
+def test_blocked_robot_faults_within_0_2_s(build, tmp_path):
+    """Issue 19: a blocked robot got 2.5 s of full torque. Now: stuck_encoder (saturated torque
+    without measured motion) latches within limits.stuck_encoder_time, then zero torque."""
+    res, log, _ = _inject(build, tmp_path, "--block-at", "1500")
+    assert res["returncode"] == 1 and res["fault"] == "stuck_encoder"
+    assert 1500 < res["fault_tick"] <= 1500 + 200
+    tau = _tau(log)
+    at_limit = np.abs(tau[1500:]) >= 1.7 * (1 - 1e-9)
+    assert at_limit.sum(axis=0).max() <= 0.2 * 1000  # ticks of full torque after the block
+    assert np.all(tau[-1] == 0) and res["stopped_tick"] == res["fault_tick"]
+
+
+def test_frozen_encoder_faults_before_the_robot_runs_away(build, tmp_path):
+    res, log, truth = _inject(build, tmp_path, "--freeze-encoder-at", "1500")
+    assert res["fault"] == "stuck_encoder" and res["fault_tick"] - 1500 <= 200
+    moved = np.abs(np.column_stack([truth["theta2"], truth["theta5"]])[res["fault_tick"]]
+                   - np.column_stack([truth["theta2"], truth["theta5"]])[1500])
+    assert moved.max() < 0.03  # rad the robot moved, unseen, before the torque went to zero
+    assert np.all(_tau(log)[-1] == 0)
+
+
+def test_reference_jump_latches_tracking_error_and_holds(build, tmp_path):
+    """A 0.3 rad jump of the reference mid-run (after the pre-run check) saturated 654 ticks
+    before; now tracking_error latches at the jump and the controlled stop decelerates and holds
+    (hold_time 1 s), then zero torque."""
+    res, log, truth = _inject(build, tmp_path, "--reference-jump-at", "1500:0.3")
+    assert res["fault"] == "tracking_error" and res["fault_tick"] == 1500
+    assert res["stop_mode"] == "hold" and res["stop_tick"] == 1500
+    assert res["stopped_tick"] == 1500 + 1000
+    tau = _tau(log)
+    assert np.abs(tau[1501:2500]).max() > 0  # holding against gravity, not unpowered
+    assert np.all(tau[-1] == 0)
+    w = np.column_stack([truth["omega2"], truth["omega5"]])
+    th = np.column_stack([truth["theta2"], truth["theta5"]])
+    assert np.abs(w[2400:2500]).max() < 2 * np.pi / 132000 / 1e-3  # under a count a tick
+    assert np.abs(th[2499] - th[2000]).max() < 1e-3  # and held there
+    sat = np.abs(tau[1500:2500]) >= 1.7 * (1 - 1e-9)
+    assert sat.sum() < 100
+
+
+def test_heavy_payload_latches_saturation_time(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--payload", "2.0")
+    assert res["fault"] in ("saturation_time", "tracking_error"), res["fault"]
+    sat = np.abs(_tau(log)[:res["fault_tick"] + 1]) >= 1.7 * (1 - 1e-9)
+    assert sat.sum(axis=0).max() <= 0.1 * 1000 + 1
+
+
+def test_one_missed_deadline_does_not_spike_the_velocity_or_torque(build, tmp_path):
+    """The tick after a missed deadline divides the encoder difference by the measured two
+    periods, not the nominal one (which doubled the velocity estimate and sent the torque to
+    the limit)."""
+    res, log, truth = _inject(build, tmp_path, "--miss-deadlines-at", "1500:1")
+    assert res["fault"] == "none" and res["loop"]["late_ticks"] == 1
+    est = np.column_stack([log["omega2"], log["omega5"]])[1501]
+    # the true mean velocity over the two periods the estimate spans
+    th = np.column_stack([truth["theta2"], truth["theta5"]])
+    mean = (th[1501] - th[1500]) / 0.002
+    np.testing.assert_allclose(est, mean, rtol=0.05, atol=2 * np.pi / 132000 / 0.002)
+    tau = np.abs(_tau(log))
+    assert tau[1498:1510].max() <= 1.2 * tau[1000:1490].max()
+
+
+def test_consecutive_overruns_latch_the_overrun_fault(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--miss-deadlines-at", "1500:10")
+    limit = gfm.read_gain_file(VALID).limits.overrun_limit
+    assert res["fault"] == "overrun" and res["fault_tick"] == 1500 + limit
+    assert res["stop_tick"] == res["fault_tick"] and np.all(_tau(log)[-1] == 0)
+
+
+def test_failed_torque_write_latches(build, tmp_path):
+    res, log, _ = _inject(build, tmp_path, "--fail-torque-write-at", "1500")
+    assert res["fault"] == "torque_write" and res["fault_tick"] == 1500
+    assert res["ticks_run"] == 1501 and np.all(_tau(log)[-1] == 0)
+
+
+def test_a_normal_run_trips_no_monitor(build, tmp_path):
+    res, _, _ = _inject(build, tmp_path, duration=10.0)
+    assert res["returncode"] == 0 and res["fault"] == "none" and res["ticks_run"] == 10_000
+
+
+@pytest.mark.parametrize("circle, why", [
+    (["--circle-center", "0.0775,0.45"], "singularity"),  # partly beyond the reach
+    (["--circle-center", "0.0775,0.60"], "not reachable"),
+    (["--circle-diameter", "0.25"], "max_velocity"),
+])
+def test_reference_outside_the_workspace_is_refused_before_moving(build, tmp_path, circle, why):
+    _, rt = build
+    log = tmp_path / "run.csv"
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--duration", "4",
+                           "--log", str(log), *circle], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and why in proc.stderr and "nothing moved" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not log.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary files left either
+
+
+def test_reference_table_with_a_jump_is_refused_before_moving(build, tmp_path):
+    _, rt = build
+    gf = gfm.read_gain_file(VALID)
+    traj = tr.circle(gf.params, tr.ticks(2.0))
+    th = np.asarray(traj.theta).copy()
+    th[1000:, 0] += 0.3
+    ref = runner.write_reference_csv(tmp_path / "ref.csv", (th, traj.omega, traj.alpha))
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--reference", ref],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "tick 1000" in proc.stderr and "jumps" in proc.stderr
+
+
+def test_sigint_exits_130_after_the_controlled_stop(build, tmp_path):
+    import signal
+    import time
+
+    _, rt = build
+    log = tmp_path / "run.csv"
+    proc = subprocess.Popen([str(rt), "run", "--gains", str(VALID), "--duration", "10",
+                             "--no-rt", "--log", str(log)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err
+    stats = json.loads((tmp_path / "run.json").read_text())
+    assert stats["interrupted"] and stats["stopped_tick"] - stats["stop_tick"] == 1000
+    data = runner.read_csv(log)
+    tau = np.column_stack([data["tau2"], data["tau5"]])
+    w_ref = np.column_stack([data["omega2_ref"], data["omega5_ref"]])
+    assert np.all(tau[-1] == 0) and np.abs(tau[-2]).max() > 0  # held until the end
+    assert np.all(w_ref[-100:] == 0)  # the stop's reference came to rest
+
+
+# ---- fivebar-rt command line --------------------------------------------------------------
+
+def test_log_named_json_keeps_its_log(build, tmp_path):
+    _, rt = build
+    log = tmp_path / "out.json"
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--fast", "--duration", "0.5",
+                           "--log", str(log)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert log.read_text().startswith("# fivebar-rt run")  # the CSV log, not the statistics
+    assert json.loads((tmp_path / "out.stats.json").read_text())["ticks_run"] == 500
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--log", "/nonexistent/x.csv"], "/nonexistent/x.csv: cannot create"),
+    (["--substeps", "5abc"], "--substeps"),
+    (["--substeps", "0"], "--substeps"),
+    (["--priority", "49x"], "--priority"),
+    (["--lose-encoder-at", "12q"], "--lose-encoder-at"),
+])
+def test_bad_run_options_fail_before_the_run(build, tmp_path, args, needle):
+    _, rt = build
+    proc = subprocess.run([str(rt), "run", "--gains", str(VALID), "--duration", "10", *args],
+                          capture_output=True, text=True, timeout=5)  # 10 s if it ran
+    assert proc.returncode == 2 and needle in proc.stderr and "ticks at" not in proc.stdout
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf", "1e999"])
+def test_eval_refuses_nonfinite_rows(build, bad):
+    _, rt = build
+    row = ["0.8", "2.1"] + ["0"] * 10
+    row[8] = bad
+    text = ",".join(runner.EVAL_COLUMNS) + "\n" + ",".join(row) + "\n"
+    proc = subprocess.run([str(rt), "eval", "--gains", str(VALID)], input=text,
+                          capture_output=True, text=True, timeout=10)
+    assert proc.returncode == 2 and "NaN or inf" in proc.stderr
+    assert proc.stdout.strip().splitlines()[1:] == []  # no torque row written
+
+
+@pytest.mark.parametrize("backend", ["foo", "epos2"])
+def test_bad_backend_does_not_leak_under_asan(sanitized_build, tmp_path, backend):
+    """LeakSanitizer (on with ASan on Linux) reports any allocation not freed at exit."""
+    import os
+
+    robot = tmp_path / "robot.toml"
+    gf = gfm.read_gain_file(VALID)
+    gfm.write_robot_file(robot, gf.params, name=gf.robot_name)
+    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0")
+    proc = subprocess.run([str(sanitized_build / "fivebar-rt"), "run", "--gains", str(VALID),
+                           "--backend", backend, "--robot", str(robot), "--duration", "1",
+                           "--log", str(tmp_path / "run.csv")], capture_output=True, text=True,
+                          timeout=60, env=env)
+    assert proc.returncode == (2 if backend == "foo" else 3), proc.stderr
+    assert "LeakSanitizer" not in proc.stderr and "AddressSanitizer" not in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.toml"]  # no half-written log

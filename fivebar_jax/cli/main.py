@@ -17,15 +17,20 @@ import sys
 COMMANDS = {
     "pipeline": ("fivebar_jax.cli.pipeline",
                  "the whole job on the built-in virtual robot"),
+    "params": ("fivebar_jax.cli.params", "a params JSON template for your robot's geometry"),
     "simulate": ("fivebar_jax.cli.simulate",
                  "closed-loop CTC simulation; writes a log CSV, plots and a JSON summary"),
-    "identify": ("fivebar_jax.cli.identify", "inertia, armature and friction from logs"),
+    "convert": ("fivebar_jax.cli.convert", "a ROS 2 bag (MCAP or sqlite3) to the log CSV"),
+    "identify": ("fivebar_jax.cli.identify",
+                 "inertia, armature and friction from logs (CSV or ROS 2 bags)"),
     "excitation": ("fivebar_jax.cli.excitation", "optimised excitation reference CSV"),
     "tune": ("fivebar_jax.cli.tune", "tune Kp, Kv, Ki by gradients through closed-loop rollouts"),
     "sweep": ("fivebar_jax.cli.sweep", "gain and trajectory sweeps: error vs speed, error-effort Pareto front"),
     "montecarlo": ("fivebar_jax.cli.montecarlo", "batched closed-loop Monte Carlo under plant uncertainty"),
     "export": ("fivebar_jax.cli.export", "write the gain file (+ C header, ROS 2 YAML) the robot loads"),
     "export-mjcf": ("fivebar_jax.cli.export_mjcf", "write the robot's MuJoCo model (MJCF)"),
+    "report": ("fivebar_jax.cli.report",
+               "one self-contained HTML report (+ animation) of a run folder"),
 }
 
 
@@ -41,7 +46,10 @@ def _user_errors():
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fivebar_jax import __version__
+
     parser = argparse.ArgumentParser(prog="fivebar", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"fivebar {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module, help_) in COMMANDS.items():

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
 
@@ -29,20 +30,27 @@ def add_arguments(p):
     p.add_argument("--plots", help="folder for plots and summary.json "
                    "(default: OUT without .json, plus _tune)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam", "lbfgs"),
-                   default="gauss-newton")
+                   default="gauss-newton", help="optimiser (default %(default)s)")
     p.add_argument("--steps", type=int, default=15,
                    help="iterations (gauss-newton: Jacobians) (default %(default)s)")
     p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate")
     p.add_argument("--periods", type=float, nargs="+", default=list(DEFAULT_PERIODS),
-                   help="circle periods of the training set [s]")
+                   help="circle periods of the training set [s] (without --trajectory)")
+    p.add_argument("--trajectory", nargs="+", metavar="FILE",
+                   help="training set of trajectory files instead of the circles: "
+                        + FILE_HELP)
+    p.add_argument("--holdout-trajectory", nargs="+", default=[], metavar="FILE",
+                   help="trajectory files only evaluated (before/after), not tuned on")
     p.add_argument("--encoder-phases", type=int, default=4,
                    help="average the cost over this many sub-count offsets of the encoder "
                         "grid (smooths the cost's quantisation roughness; costs that many "
                         "times the rollouts; default %(default)s)")
-    p.add_argument("--duration", type=float, default=3.0,
-                   help="horizon of each training rollout [s] (default %(default)s)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="horizon of each training rollout [s] (default 3 for circles, the "
+                        "whole file for --trajectory)")
     p.add_argument("--eval-duration", type=float, default=7.0,
-                   help="horizon of the before/after evaluation [s] (default %(default)s)")
+                   help="horizon of the before/after evaluation on circles [s] (default "
+                        "%(default)s; trajectory files are evaluated whole)")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
     p.add_argument("--diameter", type=float, default=0.100, help="circle diameter [m]")
     p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350),
@@ -57,15 +65,24 @@ def add_arguments(p):
                    help="largest ki / (kv kp) (shifted by the decay margin), in (0, 1)")
     p.add_argument("--min-decay-rate", type=float, default=None,
                    help="slowest allowed discrete mode [1/s] (default 0.01)")
-    p.add_argument("--w-tracking", type=float, default=1.0)
-    p.add_argument("--w-effort", type=float, default=0.1)
-    p.add_argument("--w-saturation", type=float, default=100.0)
-    p.add_argument("--w-integrator", type=float, default=0.01)
+    p.add_argument("--w-tracking", type=float, default=1.0,
+                   help="weight of the tracking error [per encoder count^2] "
+                        "(default %(default)s)")
+    p.add_argument("--w-effort", type=float, default=0.1,
+                   help="weight of (torque / limit)^2 (default %(default)s)")
+    p.add_argument("--w-saturation", type=float, default=100.0,
+                   help="weight of the torque beyond the limit (default %(default)s)")
+    p.add_argument("--w-integrator", type=float, default=0.01,
+                   help="weight of (integral state / its limit)^2 (default %(default)s)")
     p.add_argument("--w-chatter", type=float, default=10.0,
-                   help="weight of the tick-to-tick torque change (chatter) term")
+                   help="weight of (tick-to-tick torque change / limit)^2, the chatter "
+                        "(default %(default)s)")
     p.add_argument("--w-margin", type=float, default=1000.0,
-                   help="weight of the penalty on gain and phase margins below their minimum")
-    p.add_argument("--error", choices=("joint", "end_effector"), default="joint")
+                   help="weight of the penalty on gain and phase margins below their minimum "
+                        "(default %(default)s)")
+    p.add_argument("--error", choices=("joint", "end_effector"), default="joint",
+                   help="tracking error of the joints or the end effector's path "
+                        "(default %(default)s)")
     p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
                    help="drive effects the gains must be safe for: 'conservative' ranges "
                         "(latency up to half a tick, current loop up to 0.2 ms, a gearhead "
@@ -85,10 +102,16 @@ def add_arguments(p):
                    help="robust tuning: plants sampled around --params in the rollouts "
                         "(0: the nominal plant only; the margins use --margin-samples)")
     p.add_argument("--uncertainty", help="JSON of montecarlo.Uncertainty fields for --samples")
-    p.add_argument("--risk", choices=("mean", "cvar", "worst"), default="mean")
-    p.add_argument("--cvar-alpha", type=float, default=0.8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4")
+    p.add_argument("--risk", choices=("mean", "cvar", "worst"), default="mean",
+                   help="robust cost over the sampled plants: mean, CVaR or the worst "
+                        "(default %(default)s)")
+    p.add_argument("--cvar-alpha", type=float, default=0.8,
+                   help="CVaR level: the mean of the worst (1 - alpha) of the plants "
+                        "(default %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the sampled plants (default %(default)s)")
+    p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
+                   help="plant integrator (default %(default)s)")
     p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
 
 
@@ -102,6 +125,41 @@ def gain_bounds(args):
     return GainBounds(**kw)
 
 
+def _references(args, model_p, config):
+    """(training batch, evaluation batches (list, one per reference), labels, the
+    "trajectories" record of the gains JSON)."""
+    from fivebar_jax.studies import tuning as tu
+
+    if not args.trajectory:
+        if args.holdout_trajectory:
+            raise ValueError("--holdout-trajectory needs --trajectory (the training files)")
+        duration = 3.0 if args.duration is None else args.duration
+        circle_kw = {"center": tuple(args.center), "diameter": args.diameter,
+                     "ramp": args.ramp}
+        train = tu.paper_circles(model_p, args.periods, duration, config.rate_hz, **circle_kw)
+        evaluation = [tu.paper_circles(model_p, [T], args.eval_duration, config.rate_hz,
+                                       **circle_kw) for T in args.periods]
+        labels = [f"circle {T:g} s" for T in args.periods]
+        record = {"kind": "circle", "periods_s": list(args.periods), "duration_s": duration,
+                  "ramp_s": args.ramp, "diameter_m": args.diameter,
+                  "center_m": list(args.center), "rate_hz": config.rate_hz}
+        return train, evaluation, labels, record
+    from fivebar_jax.cli.trajectory_options import load_files
+    from fivebar_jax.io.trajectory_csv import stack_references
+
+    train_trajs, train_info = load_files(args.trajectory, model_p, config.rate_hz,
+                                         args.duration)
+    whole = (load_files(args.trajectory, model_p, config.rate_hz)[0] if args.duration
+             else train_trajs)
+    hold_trajs, hold_info = load_files(args.holdout_trajectory, model_p, config.rate_hz)
+    evaluation = [tuple(x[None] for x in tr.reference) for tr in whole + hold_trajs]
+    labels = ([os.path.basename(f) for f in args.trajectory]
+              + [os.path.basename(f) + " (held out)" for f in args.holdout_trajectory])
+    record = {"kind": "files", "files": train_info, "holdout": hold_info,
+              "duration_s": args.duration, "rate_hz": config.rate_hz}
+    return stack_references(train_trajs), evaluation, labels, record
+
+
 def run(args) -> int:
     import jax
 
@@ -110,18 +168,18 @@ def run(args) -> int:
 
     from fivebar_jax.control import stability as st
     from fivebar_jax.plots import tuning as figs
-    from fivebar_jax.control import trajectories as tr
     from fivebar_jax.studies import tuning as tu
     from fivebar_jax.io.atomic import write_json_atomic
     from fivebar_jax.cli.controller_options import runtime_controller
     from fivebar_jax.control.ctc import Gains, quantization_rms
-    from fivebar_jax.io.gains_json import read_gains_json
-    from fivebar_jax.io.params_json import params_to_dict, resolve_params
+    from fivebar_jax.io.gains_json import format_gains, read_gains_json
+    from fivebar_jax.io.gains_json import file_bytes, file_sha256, params_source_record
+    from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.uncertainty_json import read_uncertainty
     from fivebar_jax.io.summary_json import to_jsonable, write_summary
 
     for name in ("duration", "eval_duration", "diameter"):
-        if not getattr(args, name) > 0:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0")
     if not all(T > 0 for T in args.periods):
         raise ValueError("--periods must all be > 0")
@@ -142,8 +200,7 @@ def run(args) -> int:
                          "minimises a mean of squares)")
     if args.margin_samples < 0:
         raise ValueError("--margin-samples must be >= 0")
-    circle_kw = {"center": tuple(args.center), "diameter": args.diameter, "ramp": args.ramp}
-    train = tu.paper_circles(model_p, args.periods, args.duration, config.rate_hz, **circle_kw)
+    train, evaluation, labels, trajectories = _references(args, model_p, config)
     train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
     uncertainty = read_uncertainty(args.uncertainty)
     uncertainty = tu.drive_ranges(plant_p, uncertainty, args.drive, config)
@@ -159,37 +216,37 @@ def run(args) -> int:
         min_gain_margin=args.min_gain_margin, min_phase_margin_deg=args.min_phase_margin,
         allow_saturation=args.allow_saturation)
 
-    # before / after on full circles (nominal plant)
-    evaluation = tu.paper_circles(model_p, args.periods, args.eval_duration, config.rate_hz,
-                                  **circle_kw)
-    before = tu.evaluate_gains(plant_p, model_p, init, evaluation, config, args.integrator,
-                               args.substeps)
-    after = tu.evaluate_gains(plant_p, model_p, gains, evaluation, config, args.integrator,
-                              args.substeps)
+    # before / after on each whole reference (nominal plant), one call per reference
+    def evaluate(g):
+        runs = [tu.evaluate_gains(plant_p, model_p, g, ref, config, args.integrator,
+                                  args.substeps) for ref in evaluation]
+        return {k: np.concatenate([r[k] for r in runs]) if k != "error" else
+                [r[k][0] for r in runs] for k in runs[0]}
+
     def rms_of(r, key):  # both joints
         return np.sqrt(np.mean(r[key] ** 2, axis=1))
 
     def rms(r):
         return rms_of(r, "rms_error")
+
+    before, after = evaluate(init), evaluate(gains)
     floor = quantization_rms(model_p)
 
     out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
     os.makedirs(out_dir, exist_ok=True)
-    t = np.asarray(tr.ticks(args.eval_duration, config.rate_hz))
+    ts = [np.arange(len(e)) / config.rate_hz for e in before["error"]]
     figures = [
         figs.plot_loss(os.path.join(out_dir, "loss.png"), report["history"],
-                  f"fivebar tune ({optimizer})"),
-        figs.plot_tracking(os.path.join(out_dir, "tracking.png"), t, before["error"],
-                      after["error"], args.periods, floor),
-        figs.plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), args.periods,
-                             rms(before), rms(after), floor),
+                       f"fivebar tune ({optimizer})"),
+        figs.plot_tracking(os.path.join(out_dir, "tracking.png"), ts, before["error"],
+                           after["error"], labels, floor),
+        figs.plot_error_by_period(os.path.join(out_dir, "error_by_period.png"), labels,
+                                  rms(before), rms(after), floor,
+                                  "reference" if args.trajectory else "circle period"),
     ]
-    trajectories = {"kind": "circle", "periods_s": list(args.periods),
-                    "duration_s": args.duration, "ramp_s": args.ramp,
-                    "diameter_m": args.diameter, "center_m": list(args.center),
-                    "rate_hz": config.rate_hz}
     evaluation_summary = {
-        "duration_s": args.eval_duration, "periods_s": list(args.periods),
+        "duration_s": [len(e) / config.rate_hz for e in before["error"]],
+        "references": labels,
         "rms_error_rad": {"initial": rms(before), "tuned": rms(after)},
         "improvement": rms(before) / rms(after),
         "max_error_rad": {"initial": before["max_error"].max(1),
@@ -225,8 +282,10 @@ def run(args) -> int:
         "active_bounds": report["active_bounds"],
         "initial_gains": report["initial_gains"],
         "evaluation": evaluation_summary,
-        "source": {"params": args.params, "model_params": args.model_params or args.params,
-                   "model_params_values": params_to_dict(model_p)},
+        "source": {"params": args.params,
+                   "params_sha256": file_sha256(args.params),
+                   **params_source_record(args.model_params or args.params, model_p,
+                                          file_bytes(args.model_params or args.params))},
     }
     write_json_atomic(args.out, to_jsonable(doc))
     summary = {k: v for k, v in report.items() if k != "history"}
@@ -238,7 +297,7 @@ def run(args) -> int:
     print(f"tuned ({optimizer}, {report['gradient_evaluations']} gradient / "
           f"{report['forward_evaluations']} forward evaluations, {report['wall_s']:.1f} s): "
           f"loss {report['initial_loss']:.4g} -> {report['loss']:.4g}")
-    print(f"  kp = {_fmt(g['kp'])}, kv = {_fmt(g['kv'])}, ki = {_fmt(g['ki'])}")
+    print(f"  {format_gains(g)}")
     m = report["margins"]
     print(f"  worst over {m['plants']} plants' loops: gain margin {_fmt(m['gain_margin'])}, "
           f"phase margin {_fmt(m['phase_margin_deg'])} deg, delay margin "
@@ -249,8 +308,8 @@ def run(args) -> int:
     if not report["constraints_met"]:
         print("  warning: no iterate met the constraints (margins, no saturation); these are "
               "the best stable gains: do not load them before checking the margins")
-    for T, b, a in zip(args.periods, rms(before), rms(after)):
-        print(f"  period {T:g} s: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
+    for label, b, a in zip(labels, rms(before), rms(after)):
+        print(f"  {label}: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
     print(f"  wrote {args.out} and {out_dir}/")
     return 0
 

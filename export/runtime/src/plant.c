@@ -1,4 +1,4 @@
-/* The simulated robot: fivebar_jax/plants/analytic.py (AnalyticPlant), operation for operation:
+/* The simulated robot: fivebar_jax/sim/plants/analytic.py (AnalyticPlant), operation for operation:
  * forward dynamics of the plant's parameters under a torque held over the tick, integrated with
  * classical RK4 or semi-implicit Euler (omega first, then theta with the new omega) in
  * `substeps` equal steps per tick. */

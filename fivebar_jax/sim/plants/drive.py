@@ -175,12 +175,20 @@ class LatencyPlant:
     dt it runs ``latency`` s under the previous tick's command, then dt - latency s under the
     new one (0 <= latency <= dt; latency = dt is the controller's one-tick delay).
 
-    latency: scalar [s], traced (so plants of a batch may differ). The state is
-    (inner state, the previous command (2,)); the first tick's "previous" command is 0.
+    latency: scalar [s], traced (so plants of a batch may differ); or, for plants that need
+    a concrete step (MuJoCo's: whole timesteps) under jit, ``LatencyPlant.fixed(inner, s)``:
+    a static latency. The state is (inner state, the previous command (2,)); the first
+    tick's "previous" command is 0.
     """
 
     inner: Any
-    latency: Any
+    latency: Any = None
+    fixed_latency: float | None = static_field(None)
+
+    @staticmethod
+    def fixed(inner, latency: float) -> "LatencyPlant":
+        """``inner`` with a latency of ``latency`` s that jit does not trace."""
+        return LatencyPlant(inner, None, float(latency))
 
     @property
     def params(self):
@@ -197,10 +205,11 @@ class LatencyPlant:
 
     def step(self, state, tau, dt):
         s, previous = state
-        if isinstance(self.latency, jax.core.Tracer):
-            late = jnp.clip(self.latency, 0.0, dt)
+        latency = self.latency if self.fixed_latency is None else self.fixed_latency
+        if isinstance(latency, jax.core.Tracer):
+            late = jnp.clip(latency, 0.0, dt)
         else:  # concrete: plain floats, which plants with a fixed step (MuJoCo) need
-            late = float(np.clip(np.asarray(self.latency, dtype=float), 0.0, dt))
+            late = float(np.clip(np.asarray(latency, dtype=float), 0.0, dt))
         if not (isinstance(late, float) and late == 0.0):
             s = self.inner.step(s, previous, late)
         if not (isinstance(late, float) and late == dt):
