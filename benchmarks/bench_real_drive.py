@@ -197,19 +197,20 @@ def main(argv=None):
     args.duration = 5.0 if args.quick else 7.0
     all_robots = robots()
     results = []
-    for name in args.robots:
+    os.makedirs(args.out, exist_ok=True)
+    for name in args.robots:  # the results so far are written after each robot
         r = run_robot(name, all_robots[name], args.work, args)
         r["summary"] = summarise(r)
         results.append(r)
         print(name, json.dumps(r["summary"]), flush=True)
-    os.makedirs(args.out, exist_ok=True)
-    doc = {"settings": {"robots": args.robots, "quick": args.quick, "periods_s": args.periods,
-                        "duration_s": args.duration, "plant": "MuJoCo C, RK4 0.1 ms",
-                        "machine": os.uname().nodename, "cpus": os.cpu_count()},
-           "results": results}
-    with open(os.path.join(args.out, "real_drive.json"), "w") as f:
-        json.dump(doc, f, indent=1)
-    plot(results, os.path.join(args.out, "real_drive.png"))
+        doc = {"settings": {"robots": args.robots, "quick": args.quick,
+                            "periods_s": args.periods, "duration_s": args.duration,
+                            "plant": "MuJoCo C, RK4 0.1 ms", "machine": os.uname().nodename,
+                            "cpus": os.cpu_count()},
+               "results": results}
+        with open(os.path.join(args.out, "real_drive.json"), "w") as f:
+            json.dump(doc, f, indent=1)
+        plot(results, os.path.join(args.out, "real_drive.png"))
 
 
 if __name__ == "__main__":

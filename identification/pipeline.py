@@ -59,7 +59,7 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
     if not paths:
         raise ValueError("no logs given")
     t_start = time.perf_counter()
-    prior = FiveBarParams.paper() if prior is None else validate_params(prior)
+    prior = default_prior() if prior is None else validate_params(prior)
     holdout = list(holdout or ())
     logs = logio.read_logs(list(paths), prior, strict)
     held = logio.read_logs(holdout, prior, strict) if holdout else []
@@ -169,3 +169,14 @@ def identify(paths, method: str = "lmi", holdout=(), out_dir=None,
             + (" (held out)" if held_samples else ""))
     report["base_combinations"] = base.describe()
     return params, report
+
+
+def default_prior() -> FiveBarParams:
+    """The prior without --prior: the paper's links and drive train with the rotor's datasheet
+    inertia reflected through the gear (RE30: 33.5 g cm^2 x 66^2 = 0.0146 kg m^2), no friction.
+    The logs determine only combinations of the link inertias and the armature; the readable
+    parameters take the split nearest this prior, and a compliant drive's rotor is the
+    armature, so a prior without it would put the rotor's inertia on the links."""
+    from fivebar_jax.identification.generate import cad_prior
+
+    return cad_prior()

@@ -25,7 +25,8 @@ def add_arguments(p):
     p.add_argument("--strict", action="store_true",
                    help="reject any timing jitter instead of resampling small jitter")
     p.add_argument("--prior", help="params JSON of the robot's geometry, drive train and CAD "
-                   "inertia (default: the paper's robot)")
+                   "inertia (default: the paper's robot with its motors' datasheet rotor "
+                   "inertia as armature)")
     p.add_argument("--cutoff", type=float, default=None,
                    help="low-pass cut-off [Hz] (default: from the data)")
     p.add_argument("--filter", choices=("butter", "savgol", "none"), default="butter",

@@ -40,6 +40,10 @@ def add_arguments(p):
                    help="encoder noise standard deviation [counts] (overrides the JSON)")
     p.add_argument("--delay-probability", type=float, default=None,
                    help="probability of one extra tick of actuation delay (overrides the JSON)")
+    p.add_argument("--drive", choices=("given", "conservative"), default="given",
+                   help="drive effects of the sampled plants: the params' drive section "
+                        "(default) or the conservative ranges `fivebar tune` is safe for "
+                        "(latency, current loop, a compliant backlashed gear)")
     p.add_argument("--chunk", type=int, default=None,
                    help="rollouts per batch (memory bound; default 8192 without encoder noise "
                         "or random delay, else 512)")
@@ -131,6 +135,8 @@ def run(args) -> int:
     changes = {k: v for k, v in (("sensor_noise_counts", args.sensor_noise),
                                  ("delay_probability", args.delay_probability)) if v is not None}
     unc = dataclasses.replace(unc, **changes)
+    if args.drive == "conservative":
+        unc = unc.conservative_drive(config.dt)
     reference, trajectory_info = None, None
     if args.trajectory:
         from fivebar_jax.cli.trajectory_options import load_files
