@@ -8,7 +8,9 @@ runs the CTC of --gains with the controller's model --model-params (default: --p
 the gains JSON's controller settings. Rollouts are chunked and sharded over all devices; the
 same --seed gives the same statistics on any number of devices. Writes OUT/summary.json
 (percentiles of RMS and max tracking error, peak torque, saturation time; failure rates),
-OUT/histograms.png and OUT/envelope.png.
+OUT/histograms.png and OUT/envelope.png. Under ``jax.distributed`` (several processes, e.g.
+scripts/launch_montecarlo.py) the rollouts spread over every process's devices and process 0
+writes OUT/.
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def run(args) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from fivebar_jax.studies import montecarlo as mc
+    from fivebar_jax.studies import distributed, montecarlo as mc
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.gains_json import read_gains_json, recorded_controller
     from fivebar_jax.io.uncertainty_json import read_uncertainty
@@ -129,6 +131,8 @@ def run(args) -> int:
                                dtype=jnp.float32 if args.float32 else None,
                                integrator=args.integrator, substeps=args.substeps)
     stats = report["statistics"]
+    if not distributed.is_main_process():  # one job of several processes: process 0 writes
+        return 0
     os.makedirs(args.out, exist_ok=True)
     floor = quantization_rms(model_p)
     figures = [plot_histograms(os.path.join(args.out, "histograms.png"), report["samples"],

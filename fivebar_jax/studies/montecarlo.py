@@ -29,6 +29,7 @@ from fivebar_jax.control import ctc as ctl
 from fivebar_jax.sim import rollout as ro
 from fivebar_jax.control import trajectories as tr
 from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.studies import distributed
 from fivebar_jax.struct import pytree_dataclass, static_field
 from fivebar_jax.sim.plants.analytic import AnalyticPlant
 
@@ -324,7 +325,8 @@ def map_rollouts(setup: MonteCarloSetup, n: int, seed: int = 0, chunk_size: int 
     parts = []
     for idx, keep in chunks(n, chunk_size, len(devices)):
         out = runner(setup_r, seed_r, jax.device_put(jnp.asarray(idx, jnp.int32), batch))
-        parts.append(jax.tree.map(lambda x: np.asarray(x)[:keep], out))
+        # the mesh may span the devices of several processes: every process gets it all
+        parts.append(jax.tree.map(lambda x: x[:keep], distributed.gather(out)))
         if progress is not None:
             progress.update(keep)
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)

@@ -1,0 +1,99 @@
+"""Run ``fivebar montecarlo`` as one JAX distributed job of several processes.
+
+On this host, N local processes (each with its own CPU devices, or its GPUs), then the
+statistics of process 0's summary.json equal those of one process:
+
+    python scripts/launch_montecarlo.py --processes 4 -- \\
+        --params params.json --gains gains.json --n 100000 --out runs/mc
+
+One process of a job spread over hosts (start it on every host, process ids 0..N-1; process 0's
+host serves the coordinator):
+
+    python scripts/launch_montecarlo.py --coordinator host0:1234 --num-processes 2 \\
+        --process-id 0 -- --params params.json --gains gains.json --n 1000000 --out runs/mc
+
+Everything after ``--`` goes to ``fivebar montecarlo`` unchanged; every process must see the
+same files. Only process 0 writes OUT/. Exit status: the highest of the processes'.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_process(coordinator: str, num_processes: int, process_id: int, argv,
+                cpu_devices: int | None) -> int:
+    """This process's part of the job: devices, the distributed runtime, the command."""
+    if cpu_devices:
+        flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+                 if not f.startswith("--xla_force_host_platform_device_count")]
+        os.environ["XLA_FLAGS"] = " ".join(
+            flags + [f"--xla_force_host_platform_device_count={cpu_devices}"])
+    from fivebar_jax.studies import distributed
+
+    distributed.initialize(coordinator, num_processes, process_id)
+    from fivebar_jax.cli import main as cli
+
+    return cli.main(["montecarlo", *argv])
+
+
+def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float | None) -> int:
+    """Start ``processes`` copies of this script on this host and wait for all of them."""
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for i in range(processes):
+        cmd = [sys.executable, os.path.abspath(__file__), "--coordinator", coordinator,
+               "--num-processes", str(processes), "--process-id", str(i)]
+        if cpu_devices:
+            cmd += ["--cpu-devices", str(cpu_devices)]
+        procs.append(subprocess.Popen(cmd + ["--", *argv]))
+    codes = []
+    try:
+        for p in procs:
+            codes.append(p.wait(timeout=timeout))
+    finally:
+        for p in procs:  # one failed or timed out: the others would wait for it forever
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return max(codes) if len(codes) == len(procs) else 1
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--" in argv:
+        cut = argv.index("--")
+        own, rest = argv[:cut], argv[cut + 1:]
+    else:
+        own, rest = argv, []
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--processes", type=int, help="local processes to start on this host")
+    ap.add_argument("--coordinator", help="host:port of process 0 (a job over several hosts)")
+    ap.add_argument("--num-processes", type=int, help="processes of the job, all hosts")
+    ap.add_argument("--process-id", type=int, help="this process's id in the job")
+    ap.add_argument("--cpu-devices", type=int, default=1,
+                    help="XLA CPU devices per process (default 1; GPUs are unaffected)")
+    ap.add_argument("--timeout", type=float, help="seconds to wait for the local processes")
+    args = ap.parse_args(own)
+    if args.processes is not None:
+        if args.processes < 1 or args.coordinator is not None:
+            ap.error("--processes N (N >= 1) starts a local job; leave out --coordinator")
+        return launch_local(args.processes, rest, args.cpu_devices, args.timeout)
+    if None in (args.coordinator, args.num_processes, args.process_id):
+        ap.error("give --processes N, or --coordinator, --num-processes and --process-id")
+    return run_process(args.coordinator, args.num_processes, args.process_id, rest,
+                       args.cpu_devices)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
