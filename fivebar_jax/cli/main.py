@@ -3,7 +3,9 @@
 Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
 ``run(args) -> int``; this file only maps names to modules (imported lazily, so
 ``fivebar --help`` stays fast). Errors the user can fix (bad files, bad values, unreachable
-targets) end with a one-line ``fivebar <cmd>: error: ...`` and exit code 2.
+targets) end with a one-line ``fivebar <cmd>: error: ...`` and exit code 2. Compiled XLA
+programs are kept in JAX's persistent compilation cache (``compilation_cache_dir``; global
+option ``--no-cache`` to skip it), so a command's second run skips most of its compilation.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ def _user_errors():
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fivebar", description=__doc__.splitlines()[0])
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not use the persistent compilation cache (default: "
+                             "$XDG_CACHE_HOME/fivebar-jax/jax, ~/.cache/fivebar-jax/jax)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module, help_) in COMMANDS.items():
@@ -62,10 +67,42 @@ def one_cpu_device_per_core() -> None:
             f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 
+def compilation_cache_dir() -> str:
+    """The user's folder for compiled programs: $XDG_CACHE_HOME/fivebar-jax/jax, by default
+    ~/.cache/fivebar-jax/jax."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "fivebar-jax", "jax")
+
+
+_cache_chosen = False  # once per process: the pipeline's stages call main() again
+
+
+def use_compilation_cache(enabled: bool) -> None:
+    """Point JAX's persistent compilation cache at ``compilation_cache_dir()`` (unless the user
+    set JAX_COMPILATION_CACHE_DIR), caching every program (the commands compile many small
+    ones); the first call in a process decides. Before the first compilation."""
+    global _cache_chosen
+    if _cache_chosen:
+        return
+    _cache_chosen = True
+    import jax
+
+    if not enabled or jax.config.jax_compilation_cache_dir:
+        return
+    path = compilation_cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:  # a read-only home: run without the cache
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
 def main(argv=None) -> int:
     one_cpu_device_per_core()
     parser = build_parser()
     args = parser.parse_args(argv)
+    use_compilation_cache(not args.no_cache)
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)

@@ -30,6 +30,11 @@ def add_arguments(p):
     p.add_argument("--runtime-seconds", type=float, default=10.0,
                    help="how long the C runtime's loop runs on the simulated robot [s]")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke run of every stage at small settings (3 runs x 2 s, one "
+                        "Gauss-Newton step on one 0.5 s circle in Euler, 8 Monte Carlo "
+                        "rollouts x 0.5 s, 0.5 s of the runtime): checks that the stages "
+                        "run, not what they find")
 
 
 def _stage(k, n, title):
@@ -61,6 +66,13 @@ def run(args) -> int:
     from fivebar_jax.identification.generate import generate_logs
     from fivebar_jax.io.summary_json import write_summary
 
+    tune_quick, mc_quick = [], []
+    if args.quick:
+        args.runs, args.duration, args.mc, args.tune_steps = 3, 2.0, 8, 1
+        args.runtime_seconds = 0.5
+        tune_quick = ["--periods", "4", "--encoder-phases", "1", "--duration", "0.5",
+                      "--eval-duration", "0.5", "--integrator", "euler"]
+        mc_quick = ["--duration", "0.5", "--traces", "4", "--integrator", "euler"]
     if args.runs < 2:
         raise ValueError("--runs must be >= 2 (one run is held out for validation)")
     out = os.path.abspath(args.out)
@@ -81,12 +93,12 @@ def run(args) -> int:
     gains = os.path.join(d["tune"], "gains.json")
     t0 = _stage(3, n, "tune Kp, Kv, Ki by gradients through closed-loop rollouts")
     _cli(["tune", "--params", params, "--out", gains, "--plots", d["tune"],
-          "--steps", str(args.tune_steps), "--seed", str(args.seed)])
+          "--steps", str(args.tune_steps), "--seed", str(args.seed), *tune_quick])
     timings["tune"] = time.perf_counter() - t0
 
     t0 = _stage(4, n, f"Monte Carlo: {args.mc} rollouts of the tuned gains")
     _cli(["montecarlo", "--params", params, "--gains", gains, "--n", str(args.mc),
-          "--out", d["montecarlo"], "--seed", str(args.seed)])
+          "--out", d["montecarlo"], "--seed", str(args.seed), *mc_quick])
     timings["montecarlo"] = time.perf_counter() - t0
 
     gain_file = os.path.join(d["export"], "gains.toml")
