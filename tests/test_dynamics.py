@@ -54,6 +54,7 @@ def lagrangian_terms(p, th, w):
     return mass, cw, g
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("params", [PAPER, rich_params()], ids=["paper", "armature+payload"])
 def test_closed_form_matches_paper_method_and_lagrangian(params):
     th, w, _ = random_states(params)

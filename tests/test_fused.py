@@ -345,6 +345,7 @@ def test_bad_inputs_are_rejected():
         fused_summary_rollout(VIRTUAL, VIRTUAL, g, ref, integrator="midpoint")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("implementation", ["xla", "pallas-interpret"])
 def test_gradient_matches_rollout_gradient(implementation):
     """d (sum of sse + 1e-3 sum of squared torque) / d gains through the "xla" body equals the
@@ -376,6 +377,7 @@ def test_gradient_matches_rollout_gradient(implementation):
     assert_gain_gradients_equal(got, want, rtol=1e-9)
 
 
+@pytest.mark.slow
 @IMPLEMENTATIONS
 def test_gradient_of_per_robot_inputs_and_maxima(implementation):
     """Reverse mode with respect to per-robot gains, a per-robot plant parameter, the initial
@@ -429,6 +431,7 @@ def test_gradient_of_per_robot_inputs_and_maxima(implementation):
                                    err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quantize", [True, False])
 def test_gradient_without_saturation_with_delay_matches_rollout(quantize):
     """Without saturation the reverse pass stores no wind-up direction, with the one-tick delay
@@ -451,6 +454,7 @@ def test_gradient_without_saturation_with_delay_matches_rollout(quantize):
     assert_gain_gradients_equal(got, want, rtol=1e-8)
 
 
+@pytest.mark.slow
 def test_gradient_of_a_loss_on_one_row_only():
     """The reverse pass differentiates only the summary rows the loss uses (the others' zero
     cotangents are symbolic): a loss on the peak torque alone still equals autodiff of

@@ -86,6 +86,7 @@ def test_lmi_equals_wls_when_unconstrained(poor_problem):
     np.testing.assert_allclose(base.from_standard(pi), ls, rtol=1e-5, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_nonlinear_friction_fit():
     """Samples with a Stribeck bump and a wider tanh: variable projection finds them."""
     prior = gen.cad_prior()

@@ -117,6 +117,7 @@ def test_same_seed_same_statistics_on_one_and_four_devices(robot, reference):
     assert stats["rms_error"]["p50"] == pytest.approx(np.percentile(s, 50))
 
 
+@pytest.mark.slow
 def test_fused_path_equals_the_rollout_path(robot, reference):
     """Without encoder noise or random delay a study runs through the fused kernel body: the
     same plants from the same keys and the same metrics as ``rollout_metrics``, here on 4

@@ -63,6 +63,7 @@ def check_against_central_differences(f, mode, h=1e-6):
     return jac, fd
 
 
+@pytest.mark.slow
 def test_forward_mode_matches_finite_differences():
     """Default plant (20 solver iterations in a while_loop), with Coulomb friction."""
     plant = MJXPlant.create(robot(coulomb=True), **SETTINGS)
@@ -74,6 +75,7 @@ def test_forward_mode_matches_finite_differences():
     assert np.abs(fd[2:, 2:]).max() > 0.5
 
 
+@pytest.mark.slow
 def test_reverse_mode_with_one_solver_iteration_matches_finite_differences():
     """gradients='reverse' plant (iterations=1), with Coulomb friction."""
     plant = MJXPlant.create(robot(coulomb=True), gradients="reverse", iterations=1, **SETTINGS)

@@ -224,6 +224,7 @@ def analytic_reference(frictionless_virtual, short_circle):
     return run(th0)
 
 
+@pytest.mark.slow
 def test_mjx_plant_closed_loop_matches_analytic(frictionless_virtual, short_circle,
                                                  analytic_reference):
     from fivebar_jax.sim.plants.mjx import MJXPlant

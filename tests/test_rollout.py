@@ -193,12 +193,14 @@ def _check_against_central_differences(f, x0, grad, rel_step=1e-4):
             np.testing.assert_allclose(g[j], fd, rtol=1e-5, err_msg=f"leaf {k} entry {j}")
 
 
+@pytest.mark.slow
 def test_grad_wrt_gains_matches_finite_differences():
     grad = jax.grad(grad_loss)(GRAD_GAINS, VIRTUAL, GRAD_MODEL)
     _check_against_central_differences(lambda g: grad_loss(g, VIRTUAL, GRAD_MODEL),
                                         GRAD_GAINS, grad)
 
 
+@pytest.mark.slow
 def test_grad_wrt_armature_and_friction_matches_finite_differences():
     """Plant armature, viscous and Coulomb (what identification fits) and the controller
     model's armature and viscous (what it feeds forward)."""
