@@ -11,23 +11,36 @@ Peers, measured in the same run on the same machine:
     with implementation="xla", the tick written on per-joint (B,) rows, one XLA loop over the
     ticks (the CPU path of the Monte Carlo);
   * jax-f32 / jax-f64: ``fivebar_jax.sim.rollout.rollout`` with ``AnalyticPlant`` (vmap over batch);
-  * mjx: the same controller driving ``plants.mjx.MJXPlant`` (MuJoCo XLA) on the same model;
-  * mujoco-c: MuJoCo's C engine through ``plants.mujoco_c`` (``mujoco.rollout``, threads=cores);
+  * mjx-f32 / mjx-f64: the same controller through ``rollout`` driving ``plants.mjx.MJXPlant``
+    (MuJoCo XLA) on the same model, set up for throughput: timestep = the control period,
+    semi-implicit Euler, one MuJoCo step per tick, the batch sharded over the devices;
+  * mujoco-c: MuJoCo's C engine as a C user writes the loop for speed
+    (``benchmarks/mujoco_c_peer``: the libmujoco of the ``mujoco`` wheel, the runtime's
+    ``fb_controller_tick`` in C, one MjData per thread, threads = cores), same settings as mjx;
+  * mujoco-c-callback: MuJoCo C through ``plants.mujoco_c`` (``mujoco.rollout`` from a host
+    callback once per tick, the MJX plant's default 0.1 ms RK4 steps; not a default peer);
   * numpy: a plain NumPy loop over ticks (vectorised over the batch) running the same
     closed-form formulas (``closed_form`` works on NumPy arrays too);
   * pallas-f32 / pallas-f64 (GPU backend only): ``fivebar_jax.fused.fused_summary_rollout``,
     the whole horizon of a block of robots in one Pallas (Triton) kernel, plus a check of its
     summaries against the CPU ``rollout`` of the same robots;
-plus the reverse-mode gradient d loss / d gains through the fused rollout (its own reverse
+plus (``accuracy``) an accuracy-matched table: every peer's trajectory against a fine reference
+(the analytic plant, RK4 with 100 substeps per tick, float64) on the virtual robot without
+Coulomb friction (MuJoCo's dry friction is another model) and without quantisation (a count
+flip would dominate), and each peer's cheapest setting that comes as close as the fused loop's
+default (Euler, one 1 ms step) timed at its best batch; the 0.1 ms RK4 rows of the MJX plant's
+defaults are among them, named as such; plus the reverse-mode gradient d loss / d gains through the fused rollout (its own reverse
 pass: Pallas on a GPU, XLA elsewhere) and through autodiff of ``rollout`` with and without
 ``jax.checkpoint`` on each tick, each against the same path's forward.
 
 On the CPU the host is split into one XLA device per core (unless XLA_FLAGS already sets a
-count) and the JAX peers' batches are sharded over them; MJX and MuJoCo C run on one device
-(MuJoCo C uses its own thread pool, threads = cores).
+count) and the JAX peers' batches (MJX's included) are sharded over them; the C peer runs one
+thread per core.
 
     python benchmarks/bench_rollout.py --max-log2-batch 16 --budget 10 \
         --out benchmarks/results/rollout_cpu.json
+    python benchmarks/bench_rollout.py --peers fused-f32,fused-f64,mjx-f32,mjx-f64,mujoco-c,accuracy \
+        --max-log2-batch 14 --budget 10 --out benchmarks/results/rollout_cpu_peers.json
     python benchmarks/bench_rollout.py --peers pallas-f32,pallas-f64 --min-log2-batch-pallas 16 \
         --out benchmarks/results/rollout_h100.json            # on the GPU machine
     python benchmarks/bench_rollout.py --peers mjx --batches 16384 --budget 60 \
@@ -65,6 +78,8 @@ from fivebar_jax.sim.fused import fused_summary_rollout  # noqa: E402
 from fivebar_jax.sim.plants.analytic import AnalyticPlant  # noqa: E402
 from fivebar_jax.sim.rollout import rollout  # noqa: E402
 
+import matched_peers as mp  # noqa: E402  (benchmarks/, next to this script)
+
 PARAMS = fb.FiveBarParams.virtual_robot()
 GAINS = ctl.Gains.paper_hardware()
 CONFIG = ctl.ControllerConfig()  # 1 kHz, quantised encoder, raw differenced velocity
@@ -79,28 +94,30 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
 
 
-def jax_rollout_fn(dtype, integrator="euler", substeps=1, plant_factory=None, check=False):
+def jax_rollout_fn(dtype, integrator="euler", substeps=1, plant_factory=None, check=False,
+                   params=PARAMS, config=CONFIG):
     """jit(vmap(rollout)) over initial offsets; returns f(offsets (B, 2), ref) -> (B,) sse."""
-    p = _cast(PARAMS, dtype)
+    p = _cast(params, dtype)
     g = _cast(GAINS, dtype)
     plant = plant_factory(p) if plant_factory else AnalyticPlant(p, integrator, substeps)
 
     def one(off, ref):
-        _, s = rollout(plant, p, g, ref, CONFIG, theta0=ref[0][0] + off, record=False,
+        _, s = rollout(plant, p, g, ref, config, theta0=ref[0][0] + off, record=False,
                        singularity_check=check)
         return s.sse.sum()
 
     return jax.jit(jax.vmap(one, in_axes=(0, None)))
 
 
-def fused_xla_fn(dtype, integrator="euler", substeps=1, check=False):
+def fused_xla_fn(dtype, integrator="euler", substeps=1, check=False, params=PARAMS,
+                 config=CONFIG):
     """jit of the fused body as XLA over initial offsets; f(offsets (B, 2), ref) -> (B,) sse.
     The params are closed over (compiled in as constants, as in the Pallas peer)."""
-    p = _cast(PARAMS, dtype)
+    p = _cast(params, dtype)
     g = _cast(GAINS, dtype)
 
     def run(offs, ref):
-        s = fused_summary_rollout(p, p, g, ref, CONFIG, theta0=ref[0][0] + offs,
+        s = fused_summary_rollout(p, p, g, ref, config, theta0=ref[0][0] + offs,
                                   integrator=integrator, substeps=substeps,
                                   singularity_check=check, implementation="xla")
         return s.sse.sum(-1)
@@ -237,10 +254,11 @@ def _offsets(batch, dtype, shard=True):
     return offs
 
 
-def measure(name, make, batches, ticks, dtype, budget_s, shard=True):
+def measure(name, make, batches, ticks, dtype, budget_s, shard=True, keep=None):
     """Steps/s for each batch size until the timed runs of one size exceed the time budget or
     memory runs out. ``make()`` returns a jitted f(offsets, ref); each size is compiled first
-    (ahead of time, timed as compile_s) and the budget counts only the timed runs."""
+    (ahead of time, timed as compile_s) and the budget counts only the timed runs. ``keep``: a
+    dict that receives name -> (compiled, offsets, ref, batch) of the fastest batch."""
     rows = []
     fn = make()
     ref = reference(ticks, dtype)
@@ -262,6 +280,8 @@ def measure(name, make, batches, ticks, dtype, budget_s, shard=True):
             break
         rows.append({"batch": b, "ticks": ticks, "seconds": sec, "steps_per_s": b * ticks / sec,
                      "compile_s": compile_s})
+        if keep is not None and b * ticks / sec >= max(r.get("steps_per_s", 0.0) for r in rows):
+            keep[name] = (compiled, offs, ref, b)  # the best batch so far, for interleaving
         print(f"  {name:18s} batch {b:>9d}: {b * ticks / sec:10.3g} steps/s "
               f"({sec * 1e3:.1f} ms for {ticks} ticks; compile {compile_s:.1f} s)", flush=True)
         if total > budget_s:
@@ -297,7 +317,14 @@ def main(argv=None):
     ap.add_argument("--grad-paths", default="fused,rollout",
                     help="gradient paths (on a GPU, rollout's compile takes minutes)")
     ap.add_argument("--peers", default="fused-f32,fused-f64,fused-f32-rk4x4,jax-f32,jax-f64,"
-                    "jax-f32-rk4x4,mjx,mujoco-c,numpy,grad")
+                    "jax-f32-rk4x4,mjx-f32,mjx-f64,mujoco-c,accuracy,numpy,grad")
+    ap.add_argument("--interleaved-rounds", type=int, default=5,
+                    help="rounds timing every peer once at its best batch, in turn (ratios "
+                         "per round: a busy machine slows all peers of a round alike)")
+    ap.add_argument("--accuracy-peers", default="fused,mjx,mujoco-c",
+                    help="peers of the accuracy-matched comparison")
+    ap.add_argument("--c-peer-build", default="build/mujoco_c_peer",
+                    help="CMake build folder of benchmarks/mujoco_c_peer")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     peers = args.peers.split(",")
@@ -333,29 +360,41 @@ def main(argv=None):
             result["peers"][name] = {"skipped": "the Pallas (Triton) kernel needs the GPU "
                                                 f"backend; this run has {jax.default_backend()}"}
             print(f"{name}: skipped ({result['peers'][name]['skipped']})", flush=True)
-    if "mjx" in peers:
-        try:
-            from fivebar_jax.sim.plants.mjx import MJXPlant
+    from fivebar_jax.sim.plants.mjx import MJXPlant
 
-            # MJX keeps its model in float64 when x64 is on: compare it with jax-f64
-            makers["mjx"] = (lambda: jax_rollout_fn(f64, plant_factory=MJXPlant.create), f64,
-                             batches if args.batches else batches[: max(1, len(batches) - 2)])
-        except ImportError as exc:
-            result["peers"]["mjx"] = {"skipped": str(exc)}
-    if "mujoco-c" in peers:
-        try:
-            from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
+    dt = CONFIG.dt
+    matched = mp.mujoco_settings(dt, "Euler")  # timestep = control period, one step per tick
+    # "-tol": the solver's tolerance 1e-6 instead of 1e-10 (in float32 1e-10 is below the
+    # round-off, so the Newton solver may run all its iterations)
+    loose = matched.replace(tolerance=1e-6)
+    for name, dtype, st in (("mjx-f32", f32, matched), ("mjx-f64", f64, matched),
+                            ("mjx-f32-tol", f32, loose), ("mjx-f64-tol", f64, loose)):
+        if name in peers:
+            makers[name] = (lambda dtype=dtype, st=st: jax_rollout_fn(
+                dtype, plant_factory=lambda p: MJXPlant.create(p, st)), dtype, batches)
+    if "mujoco-c-callback" in peers:
+        from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
 
-            makers["mujoco-c"] = (lambda: jax_rollout_fn(f64, plant_factory=MuJoCoCPlant.create),
-                                  f64, batches[: max(1, len(batches) - 2)])
-        except ImportError as exc:
-            result["peers"]["mujoco-c"] = {"skipped": str(exc)}
+        makers["mujoco-c-callback"] = (lambda: jax_rollout_fn(
+            f64, plant_factory=MuJoCoCPlant.create), f64, batches[: max(1, len(batches) - 2)])
+    c_peer = None
+    if "mujoco-c" in peers or "accuracy" in peers:
+        c_peer = mp.CPeer(args.c_peer_build)
+    settings_of = {"mjx-f32": matched.to_dict(), "mjx-f64": matched.to_dict(),
+                   "mjx-f32-tol": loose.to_dict(), "mjx-f64-tol": loose.to_dict(),
+                   "mujoco-c": matched.to_dict(),
+                   "mujoco-c-callback": mp.mujoco_settings(1e-4, "RK4").to_dict()}
+    result["settings"] = {name: settings_of.get(name, {"integrator": "euler" if "rk4" not in
+                                                       name else "rk4x4", "timestep": dt})
+                          for name in peers if name not in ("grad", "numpy", "accuracy")}
+    best = {}  # name -> the compiled program of its fastest batch (interleaved rounds)
     for name in peers:
         if name in makers:
             make, dtype, bs = makers[name]
             print(f"{name}:", flush=True)
-            result["peers"][name] = measure(name, make, bs, args.ticks, dtype, args.budget,
-                                            shard=name not in ("mjx", "mujoco-c"))
+            with jax.enable_x64(dtype == f64):  # MJX computes in float32 only without x64
+                result["peers"][name] = measure(name, make, bs, args.ticks, dtype, args.budget,
+                                                shard=name != "mujoco-c-callback", keep=best)
             compile_s = sum(r.get("compile_s", 0.0) for r in result["peers"][name])
             result["compile_seconds"][name] = compile_s
             print(f"  {name}: {compile_s:.1f} s of compilation (not in the budget)", flush=True)
@@ -368,6 +407,26 @@ def main(argv=None):
                     print(f"  check failed: {check['error']}", flush=True)
                 result.setdefault("pallas_check", {})[name] = check
             _write(args.out, result)
+    if "mujoco-c" in peers:
+        print("mujoco-c:", flush=True)
+        files = c_peer.files(PARAMS, GAINS, CONFIG, reference(args.ticks, f64), matched)
+        result["peers"]["mujoco-c"] = measure_c_peer(c_peer, files, batches, args.ticks,
+                                                     args.budget)
+        result["mujoco_c_parity"] = mp.c_peer_parity(
+            c_peer, PARAMS, GAINS, ctl.ControllerConfig(quantize=False),
+            reference(args.ticks, f64), matched,
+            np.asarray(_offsets(8, f64, shard=False)))
+        print(f"  parity with the Python MuJoCo C plant: {result['mujoco_c_parity']}",
+              flush=True)
+        _write(args.out, result)
+    if args.interleaved_rounds and len(best) + ("mujoco-c" in result["peers"]) > 1:
+        print("interleaved rounds at each peer's best batch:", flush=True)
+        result["interleaved"] = interleaved(best, c_peer, result, args)
+        _write(args.out, result)
+    if "accuracy" in peers:
+        print("accuracy:", flush=True)
+        result["accuracy"] = accuracy(c_peer, result, args)
+        _write(args.out, result)
     if "numpy" in peers:
         print("numpy:", flush=True)
         rows = []
@@ -389,6 +448,156 @@ def main(argv=None):
     _write(args.out, result)
     plot(result, os.path.splitext(args.out)[0] + ".png")
     print(f"wrote {args.out}")
+
+
+def measure_c_peer(c_peer, files, batches, ticks, budget_s, threads=None):
+    """Steps/s of the C peer for each batch size (best of 2 runs of the batch), until a batch
+    takes longer than the budget."""
+    rows = []
+    for b in batches:
+        if rows and 3 * b * ticks / rows[-1]["steps_per_s"] > budget_s:
+            break
+        t0 = time.perf_counter()
+        out, _ = c_peer.run(files, np.asarray(_offsets(b, jnp.float64, shard=False)),
+                            threads=threads, repeats=2)
+        total = time.perf_counter() - t0
+        rows.append({"batch": b, "ticks": ticks, "seconds": out["seconds"],
+                     "steps_per_s": out["steps_per_s"], "threads": out["threads"],
+                     "faults": out["faults"]})
+        print(f"  {'mujoco-c':18s} batch {b:>9d}: {out['steps_per_s']:10.3g} steps/s "
+              f"({out['seconds'] * 1e3:.1f} ms for {ticks} ticks, {out['threads']} threads)",
+              flush=True)
+        if total > budget_s:
+            break
+    return rows
+
+
+def interleaved(best, c_peer, result, args):
+    """Each peer's fastest batch timed once per round, the peers in turn, for
+    ``--interleaved-rounds`` rounds; per peer the fastest round and the median over rounds of
+    fused-f32's rate over its rate in the same round."""
+    runs = {name: (lambda c=c, o=o, r=r: jax.block_until_ready(c(o, r)), b)
+            for name, (c, o, r, b) in best.items()}
+    if "mujoco-c" in result["peers"]:
+        b = _best_batch(result, "mujoco-c", 1)
+        files = c_peer.files(PARAMS, GAINS, CONFIG, reference(args.ticks, jnp.float64),
+                             mp.mujoco_settings(CONFIG.dt, "Euler"))
+        offs = np.asarray(_offsets(b, jnp.float64, shard=False))
+        runs["mujoco-c"] = (lambda: c_peer.run(files, offs, repeats=1), b)
+    rates = {name: [] for name in runs}
+    for _ in range(args.interleaved_rounds):
+        for name, (run, b) in runs.items():
+            with jax.enable_x64("f32" not in name):
+                t0 = time.perf_counter()
+                out = run()
+                sec = out[0]["seconds"] if name == "mujoco-c" else time.perf_counter() - t0
+            rates[name].append(b * args.ticks / sec)
+    anchor = rates.get("fused-f32")
+    out = {}
+    for name, rs in rates.items():
+        row = {"batch": runs[name][1], "steps_per_s_best": max(rs), "steps_per_s_rounds": rs}
+        if anchor:
+            row["fused_f32_ratio_median"] = float(np.median([a / r for a, r in zip(anchor, rs)]))
+        out[name] = row
+        print(f"  {name:18s} batch {row['batch']:>6d}: best {max(rs):.3g} steps/s"
+              + (f"; fused-f32 / this, median of rounds {row['fused_f32_ratio_median']:.3g}x"
+                 if anchor else ""), flush=True)
+    return out
+
+
+def _best_batch(result, name, default):
+    rows = [r for r in result["peers"].get(name, []) if isinstance(r, dict) and "steps_per_s" in r]
+    return max(rows, key=lambda r: r["steps_per_s"])["batch"] if rows else default
+
+
+def accuracy(c_peer, result, args):
+    """The accuracy-matched comparison (``matched_peers.accuracy_study``) on the virtual robot
+    without Coulomb friction and without quantisation: the fused loop (its error from
+    ``rollout`` on the analytic plant of the same integrator; the fused body's float64
+    summaries equal it to ~1e-12), MJX and MuJoCo C at 1 ms / 0.5 ms / 0.25 ms Euler and 1 ms /
+    0.1 ms RK4 (the last: the MJX plant's defaults). Each setting is timed at its peer's best
+    batch of the main table (or --accuracy-batch defaults)."""
+    from fivebar_jax.sim.plants.analytic import AnalyticPlant
+    from fivebar_jax.sim.plants.mjx import MJXPlant
+    from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
+
+    f32, f64 = jnp.float32, jnp.float64
+    a = PARAMS.actuators
+    params = PARAMS.replace(actuators=a.replace(coulomb=jnp.zeros_like(a.coulomb)))
+    config = ctl.ControllerConfig(quantize=False)
+    ticks = args.ticks
+    ref64 = reference(ticks, f64)
+    offs = np.asarray(_offsets(4, f64, shard=False))
+    fused_settings = {"euler 1 ms (x1)": ("euler", 1), "euler 0.5 ms (x2)": ("euler", 2),
+                      "rk4 1 ms (x1)": ("rk4", 1)}
+    mj_settings = {"Euler 1 ms": (1e-3, "Euler"), "Euler 0.5 ms": (5e-4, "Euler"),
+                   "Euler 0.25 ms": (2.5e-4, "Euler"), "RK4 1 ms": (1e-3, "RK4"),
+                   "RK4 0.1 ms (MJX plant defaults)": (1e-4, "RK4")}
+    candidates = {peer: [] for peer in args.accuracy_peers.split(",")}
+    for dtype in (f32, f64):
+        tag = "f32" if dtype == f32 else "f64"
+        for label, (integ, n) in fused_settings.items():
+            if "fused" not in candidates:
+                break
+            candidates["fused"].append((f"{tag} {label}", lambda p, i=integ, n=n:
+                                        AnalyticPlant(p, i, n), dtype,
+                                        {"integrator": integ, "substeps": n}))
+        for label, (ts, integ) in mj_settings.items():
+            if ("mjx" not in candidates or label == "Euler 0.25 ms"
+                    or (dtype == f32 and ts < 5e-4)):
+                continue  # MJX compiles for a minute per setting here: the informative ones
+            st = mp.mujoco_settings(ts, integ)
+            candidates["mjx"].append((f"{tag} {label}", lambda p, st=st: MJXPlant.create(p, st),
+                                      dtype, st.to_dict()))
+    for label, (ts, integ) in mj_settings.items():
+        if "mujoco-c" not in candidates:
+            break
+        st = mp.mujoco_settings(ts, integ)
+        candidates["mujoco-c"].append((f"f64 {label}", lambda p, st=st: MuJoCoCPlant.create(p, st),
+                                       f64, st.to_dict()))
+    batch = {"fused": _best_batch(result, "fused-f32", 4096),
+             "mjx": _best_batch(result, "mjx-f32", 64),
+             "mujoco-c": _best_batch(result, "mujoco-c", 256)}
+    lookup = {peer: {c[0]: c for c in cands} for peer, cands in candidates.items()}
+
+    def time_jax(peer):
+        def timer(label):
+            _, _, dtype, st = lookup[peer][label]
+            if peer == "fused":
+                make = lambda: fused_xla_fn(dtype, st["integrator"], st["substeps"],  # noqa: E731
+                                            params=params, config=config)
+            else:
+                sim = mp.mujoco_settings(st["timestep"], st["integrator"])
+                make = lambda: jax_rollout_fn(dtype, plant_factory=lambda p: MJXPlant.create(  # noqa: E731
+                    p, sim), params=params, config=config)
+            b = batch[peer]
+            with jax.enable_x64(dtype == f64):
+                rows = measure(f"{peer} {label}", make, [b], ticks, dtype, args.budget)
+            return rows[0]
+        return timer
+
+    def time_c(label):
+        _, _, _, st = lookup["mujoco-c"][label]
+        sim = mp.mujoco_settings(st["timestep"], st["integrator"])
+        files = c_peer.files(params, GAINS, config, ref64, sim, tag="accuracy")
+        return measure_c_peer(c_peer, files, [batch["mujoco-c"]], ticks, args.budget)[0]
+
+    study = mp.accuracy_study(params, GAINS, config, ref64, offs, candidates,
+                              {"fused": time_jax("fused"), "mjx": time_jax("mjx"),
+                               "mujoco-c": time_c})
+    study["batches"] = batch
+    study["problem"] = ("virtual robot without Coulomb friction, quantisation off, paper "
+                        f"gains, circle period 4 s, {ticks} ticks, {len(offs)} initial offsets")
+    # tolerances: every peer's Euler at 1 ms (5e-6), Euler at 0.5 ms or RK4 (2.5e-6), RK4 at
+    # 1 ms in float64 (1e-9), and 1e-10
+    study["matched"] = [mp.matched_table(study, tol, "fused")
+                        for tol in (5e-6, 2.5e-6, 1e-9, 1e-10)]
+    for m in study["matched"]:
+        print(f"  within {m['tolerance_rad']:.2e} rad: " + "; ".join(
+            f"{peer} {row['setting']} {row['steps_per_s']:.3g} steps/s (fused "
+            f"{row['anchor_speedup']:.3g}x)" if row else f"{peer}: none"
+            for peer, row in sorted(m["peers"].items())), flush=True)
+    return study
 
 
 def _write(path, result):
