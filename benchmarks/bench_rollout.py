@@ -446,6 +446,8 @@ def main(argv=None):
                                                   rounds=args.grad_rounds)
                               for path in args.grad_paths.split(",")}
     _write(args.out, result)
+    if c_peer is not None:
+        c_peer.close()  # its temporary model, gain and reference files
     plot(result, os.path.splitext(args.out)[0] + ".png")
     print(f"wrote {args.out}")
 
