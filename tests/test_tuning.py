@@ -85,7 +85,9 @@ def test_cost_terms_match_a_direct_rollout(robot, refs, problem):
     assert float(r @ r) == pytest.approx(cost, rel=1e-10)
     b, t = refs[0].shape[:2]
     w = problem.weights
-    sig = r.reshape(1, b, 4, t, 2)
+    n_terms = len(tu.TERMS)
+    assert r.size == b * n_terms * t * 2  # no margin plants in this problem: no penalty rows
+    sig = r.reshape(1, b, n_terms, t, 2)
     tracking = sig[0, :, 0] / np.sqrt(float(w.tracking) / (b * t * 2))
     direct = tu.evaluate_gains(robot, robot, gains, refs, integrator="euler")
     q = np.asarray(robot.actuators.encoder_resolution)
@@ -158,7 +160,8 @@ def rewards_instability(problem):
     torque chatter of a loop that is unstable at the sample rate (bang-bang at the limit).
     (Negative weights bypass LossWeights' check of Python floats on purpose.)"""
     w = tu.LossWeights(tracking=jnp.asarray(0.0), effort=jnp.asarray(-1e3),
-                       saturation=jnp.asarray(-1e3), integrator=jnp.asarray(0.0))
+                       saturation=jnp.asarray(-1e3), integrator=jnp.asarray(0.0),
+                       chatter=jnp.asarray(0.0), margin=jnp.asarray(0.0))
     return problem.replace(weights=w)
 
 
@@ -174,7 +177,9 @@ def test_cannot_force_gains_out_of_the_stable_region(robot, problem, optimizer, 
                      ki=jnp.array([1000.0, 1000.0]))
     gains, report = tu.tune_gains(robot, robot, problem=bad, optimizer=optimizer, steps=4,
                                   learning_rate=lr, init=init, bounds=WIDE,
-                                  show_progress=False)
+                                  allow_saturation=True,  # the cost pays for saturation
+                                  min_gain_margin=1.0, min_phase_margin_deg=0.0,
+                                  show_progress=False)  # (only the stability region here)
     st.check_gains(gains, problem.config)
     assert report["loss"] < report["initial_loss"]  # it did chase the reward
     if lr > 1:
@@ -217,7 +222,7 @@ def test_robust_problem_with_delay_and_cvar(robot, refs):
     terms, _ = jax.jit(tu.cost_terms)(g, robust)
     w = robust.weights
     per_plant = np.mean(np.asarray(terms) @ np.array([w.tracking, w.effort, w.saturation,
-                                                      w.integrator]), axis=1)
+                                                      w.integrator, w.chatter]), axis=1)
     assert cost_cvar == pytest.approx(np.sort(per_plant)[2:].mean(), rel=1e-10)
     assert cost_cvar > per_plant.mean()
     assert np.ptp(per_plant) > 0  # the sampled plants differ
@@ -271,7 +276,7 @@ def test_fivebar_sweep_cli(tmp_path):
     rc = cli.main(["sweep", "--params", "virtual", "--out", str(out), "--periods", "3", "6",
                    "--diameters", "0.1", "0.06", "--effort-weights", "0", "100",
                    "--train-periods", *map(str, PERIODS), "--duration", str(DURATION),
-                   "--ramp", str(RAMP), "--eval-duration", str(DURATION), "--steps", "1",
+                   "--ramp", str(RAMP), "--eval-duration", str(DURATION), "--steps", "3",
                    "--integrator", "euler"])
     assert rc == 0
     rows = list(csv.DictReader((out / "sweep.csv").open()))
@@ -281,7 +286,9 @@ def test_fivebar_sweep_cli(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert 1 <= len(summary["pareto_front"]) <= 2
     tuned = {t["effort_weight"]: t for t in summary["tuned"]}
-    assert tuned[100.0]["rms_torque_Nm"] <= tuned[0.0]["rms_torque_Nm"] * (1 + 1e-9)
+    # the effort weight moves the optimum along the front: tracking is given up for effort
+    # (the evaluation circles' torque RMS is not monotone in it: it is mostly feedforward)
+    assert tuned[100.0]["rms_error_rad"] > tuned[0.0]["rms_error_rad"]
     for name in ("error_vs_speed.png", "pareto.png", "tuning.csv"):
         assert (out / name).stat().st_size > 0
 

@@ -176,17 +176,20 @@ def make_problem(plant_params: FiveBarParams, model_params: FiveBarParams, refer
         plant = mc.UncertainPlant(mc.setup_plant(setup, plant_params),
                                   extra_delay=jnp.array(False))
         plants = jax.tree.map(lambda x: jnp.asarray(x)[None], plant)  # S = 1
-    margin_plants = omegas = None
-    if margin_drives:
-        omegas = mg.frequency_grid(config)
-        margin_plants = jnp.asarray(np.stack([[mg.plant_response(jd, config, omegas)
-                                               for jd in pair] for pair in margin_drives]))
-        omegas = jnp.asarray(omegas)
-    return TuningProblem(plants=plants, model=model_params, references=references,
-                         config=config, weights=weights, margin_plants=margin_plants,
-                         omegas=omegas, risk=risk, cvar_alpha=cvar_alpha,
-                         min_gain_margin=float(min_gain_margin),
-                         min_phase_margin_deg=float(min_phase_margin_deg))
+    problem = TuningProblem(plants=plants, model=model_params, references=references,
+                            config=config, weights=weights, risk=risk, cvar_alpha=cvar_alpha,
+                            min_gain_margin=float(min_gain_margin),
+                            min_phase_margin_deg=float(min_phase_margin_deg))
+    return with_margin_plants(problem, margin_drives) if margin_drives else problem
+
+
+def with_margin_plants(problem: TuningProblem, drives) -> TuningProblem:
+    """``problem`` whose cost keeps the margins of the joint loops of ``drives`` (pairs of
+    ``margins.JointDrive``): their plant responses on ``margins.frequency_grid``."""
+    omegas = mg.frequency_grid(problem.config)
+    responses = np.stack([[mg.plant_response(jd, problem.config, omegas) for jd in pair]
+                          for pair in drives])
+    return problem.replace(margin_plants=jnp.asarray(responses), omegas=jnp.asarray(omegas))
 
 
 DRIVE_MODES = ("auto", "conservative", "given")
@@ -453,13 +456,14 @@ _KERNELS: dict = {}
 
 def kernels(problem: TuningProblem, gain_map: st.StableGainMap, cfgs,
             min_decay_rate: float) -> Kernels:
-    """Cached ``Kernels`` for (problem's plants, model and references, by identity; its
-    static settings; the region)."""
+    """Cached ``Kernels`` for (problem's plants, model, references and margin plants, by
+    identity; its static settings; the region)."""
     import optax
 
-    key = (id(problem.plants), id(problem.model), id(problem.references), problem.config,
-           problem.risk, problem.cvar_alpha, problem.weights.error, gain_map, tuple(cfgs),
-           min_decay_rate)
+    key = (id(problem.plants), id(problem.model), id(problem.references),
+           id(problem.margin_plants), problem.config, problem.risk, problem.cvar_alpha,
+           problem.min_gain_margin, problem.min_phase_margin_deg, problem.weights.error,
+           gain_map, tuple(cfgs), min_decay_rate)
     hit = _KERNELS.get(key)
     if hit is not None:
         return hit[1]
@@ -720,6 +724,10 @@ def tune_gains(plant_params: FiveBarParams, model_params: FiveBarParams, referen
                                          uncertainty or mc.Uncertainty(), margin_samples, seed)
     margin_check = MarginCheck(tuple(tuple(p) for p in margin_drives), config,
                                min_gain_margin, min_phase_margin_deg, min_decay_rate)
+    if problem is not None and problem.margin_plants is None:
+        problem = with_margin_plants(problem.replace(
+            min_gain_margin=float(min_gain_margin),
+            min_phase_margin_deg=float(min_phase_margin_deg)), margin_drives)
     if problem is None:
         if references is None:
             references = paper_circles(model_params, rate_hz=config.rate_hz)
