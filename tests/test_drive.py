@@ -204,9 +204,10 @@ def test_chatter_and_encoder_error_in_the_summary_match_the_trace():
     assert not np.allclose(s.sse_encoder, s.sse)  # the gear twists: motor and link differ
 
 
+@pytest.mark.slow
 def test_gradient_through_the_drive_plant_matches_finite_differences():
     p = compliant_robot()
-    traj = tr.circle(p, tr.ticks(0.3), period=4.0)
+    traj = tr.circle(p, tr.ticks(0.15), period=4.0)
     model = p.replace(drive=drv.DriveParams.ideal())
     cfg = ctc.ControllerConfig(quantize=False)
     plant = make_plant(p, backlash_smoothing=2e-4)

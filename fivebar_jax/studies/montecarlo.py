@@ -35,7 +35,7 @@ from fivebar_jax.sim.plants.analytic import AnalyticPlant
 from fivebar_jax.sim.plants.drive import (
     DrivePlant,
     LatencyPlant,
-    _concretely_zero,
+    concretely_zero,
     encoder_angle,
 )
 
@@ -297,9 +297,9 @@ def plant_structure(nominal: FiveBarParams, unc: Uncertainty) -> tuple:
     """(compliant, latency, current-loop lag): which drive effects a study's plants have, from
     the nominal params (concrete) and the uncertainty."""
     compliant = nominal.drive.compliant or unc.samples_transmission
-    latency = unc.latency is not None or not _concretely_zero(nominal.drive.latency)
+    latency = unc.latency is not None or not concretely_zero(nominal.drive.latency)
     lag = (unc.current_time_constant is not None
-           or not _concretely_zero(nominal.drive.current_time_constant))
+           or not concretely_zero(nominal.drive.current_time_constant))
     return (bool(compliant), bool(latency), bool(lag))
 
 

@@ -229,15 +229,15 @@ def make_plant(params: FiveBarParams, integrator: str = "rk4", substeps: int = 1
     """
     d = params.drive
     if latency is None:
-        latency = not _concretely_zero(d.latency)
-    if d.compliant or not _concretely_zero(d.current_time_constant):
+        latency = not concretely_zero(d.latency)
+    if d.compliant or not concretely_zero(d.current_time_constant):
         plant = DrivePlant(params, integrator, drive_substeps, backlash_smoothing)
     else:
         plant = AnalyticPlant(params, integrator, substeps)
     return LatencyPlant(plant, d.latency) if latency else plant
 
 
-def _concretely_zero(x) -> bool:
+def concretely_zero(x) -> bool:
     """Whether x is known (not traced) to be all zeros."""
     try:
         return bool(jnp.all(jnp.asarray(x) == 0))
