@@ -315,6 +315,8 @@ def run(args) -> int:
 
 
 def _fmt(values) -> str:
-    """Numbers to 4 significant digits: [4.666e+04, 3.815e+04]."""
-    return "[" + ", ".join(f"{float(v):.4g}" for v in values) + "]"
+    """A list of numbers for people: [4.666e+04, 3.815e+04]."""
+    from fivebar_jax.io.gains_json import format_number
+
+    return "[" + ", ".join(format_number(v, 4) for v in values) + "]"
 
