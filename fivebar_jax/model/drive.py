@@ -85,16 +85,20 @@ class DriveParams:
         return self.compliant and self.encoder == "motor"
 
 
+def concretely_zero(x) -> bool:
+    """Whether x is known (not traced) to be all zeros."""
+    try:
+        return bool(np.all(np.asarray(x) == 0))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerBoolConversionError):
+        return False
+
+
 def is_ideal(drive: DriveParams) -> bool:
     """Whether the drive is the ideal one (rigid, zero latency and current-loop lag). Needs
     concrete values (outside jit); traced values count as not ideal."""
-    if drive.compliant:
-        return False
-    try:
-        return bool(np.all(np.asarray(drive.latency) == 0)
-                    and np.all(np.asarray(drive.current_time_constant) == 0))
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return False
+    return (not drive.compliant and concretely_zero(drive.latency)
+            and concretely_zero(drive.current_time_constant))
 
 
 def validate_drive(d: DriveParams, period: float | None = None) -> DriveParams:

@@ -28,6 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from fivebar_jax.control import ctc as ctl
 from fivebar_jax.sim import rollout as ro
 from fivebar_jax.control import trajectories as tr
+from fivebar_jax.model.drive import concretely_zero
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.studies import distributed
 from fivebar_jax.struct import pytree_dataclass, static_field
@@ -35,7 +36,6 @@ from fivebar_jax.sim.plants.analytic import AnalyticPlant
 from fivebar_jax.sim.plants.drive import (
     DrivePlant,
     LatencyPlant,
-    concretely_zero,
     encoder_angle,
 )
 

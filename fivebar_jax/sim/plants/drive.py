@@ -229,17 +229,9 @@ def make_plant(params: FiveBarParams, integrator: str = "rk4", substeps: int = 1
     """
     d = params.drive
     if latency is None:
-        latency = not concretely_zero(d.latency)
-    if d.compliant or not concretely_zero(d.current_time_constant):
+        latency = not drv.concretely_zero(d.latency)
+    if d.compliant or not drv.concretely_zero(d.current_time_constant):
         plant = DrivePlant(params, integrator, drive_substeps, backlash_smoothing)
     else:
         plant = AnalyticPlant(params, integrator, substeps)
     return LatencyPlant(plant, d.latency) if latency else plant
-
-
-def concretely_zero(x) -> bool:
-    """Whether x is known (not traced) to be all zeros."""
-    try:
-        return bool(jnp.all(jnp.asarray(x) == 0))
-    except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError):
-        return False
