@@ -1,17 +1,39 @@
 """Identification benchmark: this package's IDIM-LMI (+ output error) against MuJoCo's own
-toolbox ``mujoco.sysid`` on the same generated logs (4 runs x 8 s at 1 kHz, mismatched CTC,
-quantised encoder, 0.005 N m torque noise; one more run held out).
+toolbox ``mujoco.sysid`` on the same generated logs, from three robots:
 
-    python benchmarks/bench_identification.py [--plant analytic|mjx] [--oe] [--skip-sysid]
+* ``analytic``: the hidden robot (``generate.hidden_robot``) as the analytic plant (RK4, 4
+  substeps; tanh-smoothed Coulomb friction): our model family;
+* ``mujoco``: the same robot as MuJoCo's C engine runs it (``MuJoCoCPlant``: 0.1 ms RK4, the
+  loop closed by an equality constraint, dry friction as ``frictionloss`` that sticks at rest):
+  sysid's model family;
+* ``backlash``: that MuJoCo robot with a compliant, backlashed gear (rotor bodies coupled to
+  the links by tendons of 8000 N m/rad, 0.6 N m s/rad, a 0.15 deg dead band; encoder on the
+  motor): a drive neither tool's identified model has (both fit a rigid robot).
+
+    python benchmarks/bench_identification.py [--plants analytic,mujoco,backlash] [--runs 4]
+        [--duration 8] [--oe] [--skip-sysid] [--sysid-windows N] [--no-filter-sweep]
+
+Logs: ``--runs`` closed-loop runs of ``--duration`` s at 1 kHz for the fit and one more held
+out, mismatched CTC, quantised encoder, 0.005 N m torque noise (``generate``). Per plant and
+method, held-out torque errors (relative RMS):
+
+* ``heldout_exact``: the inverse model at the simulator's true states against the torque the
+  plant received (``validation.exact_state_errors``): the model's error without the data's;
+  "moving" leaves out ticks where a joint is slower than 0.05 rad/s (a sticking friction's
+  torque is no function of the motion);
+* ``heldout_filtered``: what ``fivebar identify`` reports: the inverse model on the filtered
+  held-out motion against the filtered logged torque ("kept": the identification's rows, away
+  from velocity reversals; "all"), next to the hidden robot's own error on the same
+  (``truth_*``: the floor the noise and the filter set);
+* key errors: reflected inertia and friction against the hidden robot.
 
 mujoco.sysid needs ``pip install "mujoco[sysid]==3.17.0"`` (adds tabulate, plotly, imageio,
-imageio-ffmpeg, narwhals, psutil; keeps mujoco 3.17.0). It fits in open loop (simulate the
-logged torques, compare the joint angles), so the logs are cut into windows that start from
-the logged state, as its docs advise for long horizons. Its parameters: armature, damping and
-frictionloss of both motors and the masses of links 3 and 4 (the payload is folded into link
-3 for the truth). Accuracy: the reflected inertia / friction errors against the hidden robot,
-and the held-out torque error of the inverse model (ours) or of MuJoCo's inverse dynamics
-(sysid's model) on the held-out run's filtered motion.
+imageio-ffmpeg, narwhals, psutil; keeps mujoco 3.17.0). It is set up as its docs advise for
+long horizons: it fits in open loop (simulate the logged torques, compare the joint angles),
+so the logs are cut into windows (``--sysid-window-s``, default 0.5 s), each starting from
+the logged state; its parameters
+are armature, damping and frictionloss of both motors and the masses of links 3 and 4 (the
+payload is folded into link 3 for the truth), on the rigid MJCF of the prior.
 """
 
 from __future__ import annotations
@@ -48,19 +70,9 @@ def key_errors(pi, truth_pi, base):
     return out
 
 
-def model_torque_error(pi, truth, prior, samples):
-    """Relative RMS of inverse dynamics of the estimate vs the hidden robot on the held-out
-    filtered motion (noise-free measure of the model)."""
-    th, w, a = (jnp.asarray(x) for x in (samples.theta, samples.omega, samples.alpha))
-    from fivebar_jax import inverse_dynamics
-
-    est = np.asarray(inverse_dynamics(reg.params_from_vector(jnp.asarray(pi), prior), th, w, a))
-    ref = np.asarray(inverse_dynamics(truth, th, w, a))
-    return val.relative_rms(est, ref)
-
-
-def run_sysid(logs, prior, window_s=0.5):
-    """mujoco.sysid on windows of the logs; returns (standard pi, seconds, info)."""
+def run_sysid(logs, prior, window_s=0.5, max_windows=None):
+    """mujoco.sysid on windows of the logs (``max_windows``: an evenly spaced subset);
+    returns (standard pi, seconds, info)."""
     import mujoco
     from mujoco import sysid
 
@@ -110,6 +122,9 @@ def run_sysid(logs, prior, window_s=0.5):
             sens = sysid.TimeSeries.from_names(t, log.theta[sl], model)
             sequences.append(sysid.ModelSequences(f"w{len(sequences)}", spec, "measured",
                                                   init, ctrl, sens))
+    if max_windows is not None and len(sequences) > max_windows:
+        pick = np.linspace(0, len(sequences) - 1, max_windows).round().astype(int)
+        sequences = [sequences[i] for i in pick]
     residual_fn = sysid.build_residual_fn(models_sequences=sequences)
     t0 = time.perf_counter()
     opt, info = sysid.optimize(initial_params=params, residual_fn=residual_fn,
@@ -125,61 +140,128 @@ def run_sysid(logs, prior, window_s=0.5):
     return pi, seconds, {"windows": len(sequences)}
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--plant", choices=("analytic", "mjx"), default="analytic")
-    ap.add_argument("--oe", action="store_true", help="also run the output-error refinement")
-    ap.add_argument("--skip-sysid", action="store_true")
-    ap.add_argument("--out", default="benchmarks/results/identification.json")
-    args = ap.parse_args(argv)
-    truth, prior = gen.hidden_robot(), gen.cad_prior()
-    folder = tempfile.mkdtemp(prefix="bench-ident-")
-    plant = None
-    if args.plant == "mjx":
-        from fivebar_jax.sim.plants.mjx import MJXPlant
+PLANTS = ("analytic", "mujoco", "backlash")
 
-        plant = MJXPlant.create(truth)
+
+def robot(name):
+    """(plant, true params) of a benchmark robot."""
+    truth = gen.hidden_robot()
+    if name == "analytic":
+        return gen.default_plant(truth), truth
+    from fivebar_jax.sim.plants.mujoco_c import MuJoCoCPlant
+
+    if name == "backlash":
+        from fivebar_jax.model.drive import DriveParams
+
+        deg = np.pi / 180.0
+        truth = truth.replace(drive=DriveParams(
+            latency=np.asarray(0.0), current_time_constant=np.zeros(2),
+            stiffness=np.full(2, 8000.0), damping=np.full(2, 0.6),
+            backlash=np.full(2, 0.15 * deg), transmission="compliant"))
+    return MuJoCoCPlant.create(truth, timestep=1e-4, integrator="RK4", nthread=1), truth
+
+
+def method_row(params, report, method, held_trace, held_path, truth_pi, base, prior):
+    pi = np.asarray(reg.vector_from_params(params))
+    est_pi = np.array([report["standard_parameters"][method][n] for n in reg.PARAM_NAMES])
+    hs = pre.preprocess(logio.read_log(held_path, prior), report["cutoff_hz"], report["filter"])
+    return {
+        "heldout_exact": val.exact_state_errors(held_trace, prior, est_pi, 1000.0),
+        "heldout_filtered": {k: report["holdout_error"][method]["idim"][0][k]
+                             for k in ("kept", "all")},
+        "truth_heldout_filtered": {k: v for k, v in val.idim_errors(hs, prior, truth_pi).items()
+                                   if k in ("kept", "all")},
+        "key_errors": key_errors(pi, truth_pi, base),
+    }
+
+
+def bench_plant(name, args, prior, base):
+    plant, truth = robot(name)
+    folder = tempfile.mkdtemp(prefix=f"bench-ident-{name}-")
+    traces = []
     t0 = time.perf_counter()
-    paths = gen.generate_logs(folder, plant=plant, n_runs=5, duration=8.0, seed=1)
-    gen_s = time.perf_counter() - t0
-    fit, held = paths[:4], paths[4:]
-    base = reg.base_parameters(prior)
+    paths = gen.generate_logs(folder, plant=plant, n_runs=args.runs + 1,
+                              duration=args.duration, seed=1, traces=traces)
+    out = {"generate_s": time.perf_counter() - t0,
+           "logs": f"{args.runs} x {args.duration:g} s at 1 kHz + 1 held out"}
+    fit, held = paths[:-1], paths[-1:]
     truth_pi = np.asarray(reg.vector_from_params(truth))
-    result = {"plant": args.plant, "generate_s": gen_s, "logs": "4 x 8 s at 1 kHz + 1 held out"}
-    for method in (("lmi", "oe") if args.oe else ("lmi",)):
+    out["truth_heldout_exact"] = val.exact_state_errors(traces[-1], prior, truth_pi, 1000.0)
+    methods = ("lmi", "oe") if args.oe else ("lmi",)
+    for method in methods:
         t0 = time.perf_counter()
         params, report = pipeline.identify(fit, method=method, holdout=held, prior=prior)
-        cold = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        pipeline.identify(fit, method=method, prior=prior)
-        warm = time.perf_counter() - t0
-        pi = np.asarray(reg.vector_from_params(params))
-        hs = pre.preprocess(logio.read_log(held[0], prior), report["cutoff_hz"])
-        result[f"ours_{method}"] = {
-            "wall_s_cold_incl_jit_and_holdout": cold, "wall_s_warm": warm,
-            "key_errors": key_errors(pi, truth_pi, base),
-            "heldout_idim_rel_rms": report["holdout_error"][method]["idim"][0]["all"],
-            "heldout_closed_loop_rel_rms_filtered":
-                report["holdout_error"][method]["closed_loop"][0]["filtered"],
-            "model_vs_truth_rel_rms": model_torque_error(pi, truth, prior, hs),
-        }
-        print(method, json.dumps(result[f"ours_{method}"], indent=1), flush=True)
-    hs = pre.preprocess(logio.read_log(held[0], prior))
-    truth_sim = val.closed_loop_errors(logio.read_logs(held, prior), prior, truth_pi,
-                                       hs.cutoff_hz)[0]
-    result["truth_heldout_closed_loop_rel_rms_filtered"] = truth_sim["filtered"]
-    result["truth_heldout_idim_rel_rms"] = val.idim_errors(hs, prior, truth_pi)["all"]
+        row = method_row(params, report, method, traces[-1], held[0], truth_pi, base, prior)
+        row["wall_s_incl_jit_and_holdout"] = time.perf_counter() - t0
+        row["settings"] = {"filter": report["filter"], "cutoff_hz": report["cutoff_hz"],
+                           "latency_s": report["drive"].get("latency_s")}
+        if method == "oe":
+            oe = report["output_error"]
+            row["settings"].update({k: oe[k] for k in ("substeps", "coulomb_smoothing",
+                                                       "smoothing_residuals", "loss_history")})
+            row["heldout_closed_loop_filtered"] = {
+                m: report["holdout_error"][m]["closed_loop"][0]["filtered"]
+                for m in ("lmi", "oe")}
+        out[f"ours_{method}"] = row
+        print(name, method, json.dumps(row, indent=1), flush=True)
+    if args.filter_sweep:
+        fc = out["ours_lmi"]["settings"]["cutoff_hz"]
+        sweep = []
+        for filt, cut in (("butter", 0.5 * fc), ("butter", 2.0 * fc), ("savgol", fc),
+                          ("savgol", 2.0 * fc)):
+            params, report = pipeline.identify(fit, method="lmi", holdout=held, prior=prior,
+                                               cutoff_hz=cut, filter=filt, ranges=False)
+            row = method_row(params, report, "lmi", traces[-1], held[0], truth_pi, base, prior)
+            sweep.append({"filter": filt, "cutoff_hz": cut, **row})
+            print(name, filt, cut, row["heldout_exact"], row["heldout_filtered"], flush=True)
+        out["filter_sweep_lmi"] = sweep
     if not args.skip_sysid:
         logs = logio.read_logs(fit, prior)
-        pi_s, sec, info = run_sysid(logs, prior)
-        result["mujoco_sysid"] = {
-            "wall_s": sec, **info, "key_errors": key_errors(pi_s, truth_pi, base),
-            "heldout_idim_rel_rms": val.idim_errors(hs, prior, pi_s)["all"],
-            "model_vs_truth_rel_rms": model_torque_error(pi_s, truth, prior, hs)}
-        print("sysid", json.dumps(result["mujoco_sysid"], indent=1), flush=True)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        pi_s, sec, info = run_sysid(logs, prior, window_s=args.sysid_window_s,
+                                    max_windows=args.sysid_windows)
+        hs = pre.preprocess(logio.read_log(held[0], prior), out["ours_lmi"]["settings"][
+            "cutoff_hz"])
+        out["mujoco_sysid"] = {
+            "wall_s": sec, **info, "settings": {"window_s": args.sysid_window_s,
+                                                "optimizer": "mujoco",
+                                                "parameters": "armature, damping, "
+                                                "frictionloss of joints 2/5; mass of links 3/4"},
+            "heldout_exact": val.exact_state_errors(traces[-1], prior, pi_s, 1000.0),
+            "heldout_filtered": {k: v for k, v in val.idim_errors(hs, prior, pi_s).items()
+                                 if k in ("kept", "all")},
+            "key_errors": key_errors(pi_s, truth_pi, base)}
+        print(name, "sysid", json.dumps(out["mujoco_sysid"], indent=1), flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plants", default=",".join(PLANTS),
+                    help=f"comma-separated, from {PLANTS}")
+    ap.add_argument("--runs", type=int, default=4, help="fit runs per plant (+1 held out)")
+    ap.add_argument("--duration", type=float, default=8.0, help="seconds per run")
+    ap.add_argument("--oe", action="store_true", help="also run the output-error refinement")
+    ap.add_argument("--skip-sysid", action="store_true")
+    ap.add_argument("--sysid-windows", type=int, default=None,
+                    help="fit sysid on this many evenly spaced 0.5 s windows (default all)")
+    ap.add_argument("--sysid-window-s", type=float, default=0.5,
+                    help="length of sysid's open-loop windows [s] (default %(default)s)")
+    ap.add_argument("--no-filter-sweep", dest="filter_sweep", action="store_false")
+    ap.add_argument("--out", default="benchmarks/results/identification.json")
+    args = ap.parse_args(argv)
+    plants = [p for p in args.plants.split(",") if p]
+    bad = [p for p in plants if p not in PLANTS]
+    if bad:
+        ap.error(f"unknown plant(s) {bad}; choose from {PLANTS}")
+    prior = gen.cad_prior()
+    base = reg.base_parameters(prior)
+    result = {"settings": {k: getattr(args, k) for k in (
+        "runs", "duration", "oe", "sysid_windows", "sysid_window_s", "filter_sweep")}}
+    for name in plants:
+        result[name] = bench_plant(name, args, prior, base)
     from fivebar_jax.io.atomic import write_json_atomic
 
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     write_json_atomic(args.out, result)
     print(json.dumps(result, indent=1))
     return 0

@@ -61,7 +61,8 @@ json.dump({"rc": rc, "wall_s": wall, "import_s": import_s, "compile_s": compile_
 
 
 def run_command(argv, cache_home, workdir):
-    """One command in a fresh process with XDG_CACHE_HOME=cache_home; its measurements."""
+    """One command in a fresh process with XDG_CACHE_HOME=cache_home; its measurements. The
+    commands carry --force: the warm run replaces the cold run's outputs."""
     out = os.path.join(workdir, "measure.json")
     env = dict(os.environ, XDG_CACHE_HOME=cache_home, MPLBACKEND="Agg")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -73,6 +74,8 @@ def run_command(argv, cache_home, workdir):
         raise RuntimeError(f"{argv[0]} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     with open(out) as f:
         row = json.load(f)
+    if row["rc"] != 0:  # the command's own exit code (cli.main returns it)
+        raise RuntimeError(f"{argv[0]} exited {row['rc']}:\n{proc.stderr[-3000:]}")
     row["process_wall_s"] = outer  # including the interpreter's start
     return row
 
@@ -99,8 +102,9 @@ def main(argv=None):
     logs_dir = os.path.join(work, "logs")
     commands = {
         "identify": None,  # built below once the logs exist
-        "tune": ["tune", "--params", "virtual", "--out", os.path.join(work, "gains.json")],
-        "pipeline": ["pipeline", "--out", os.path.join(work, "pipeline")],
+        "tune": ["tune", "--params", "virtual", "--out", os.path.join(work, "gains.json"),
+                 "--force"],
+        "pipeline": ["pipeline", "--out", os.path.join(work, "pipeline"), "--force"],
     }
     chosen = args.commands.split(",")
     if "identify" in chosen:
@@ -109,7 +113,7 @@ def main(argv=None):
 
         logs = generate_logs(logs_dir, n_runs=4, duration=8.0, seed=0)
         commands["identify"] = ["identify", *logs[:-1], "--holdout", logs[-1], "--method",
-                                "lmi", "--out", os.path.join(work, "params.json")]
+                                "lmi", "--out", os.path.join(work, "params.json"), "--force"]
     for name in chosen:
         cache_home = tempfile.mkdtemp(prefix=f"cache_{name}_", dir=work)
         rows = {}

@@ -159,6 +159,8 @@ def render_header() -> str:
         "    double allowed[2];",
         "    fb_string_form form;",
         "    const char *unit;",
+        "    int optional;     /* 1: an absent key reads as default_value */",
+        "    double default_value[2];",
         "} fb_key_spec;", "",
         "/* The validator's rules (fivebar_jax.spec.layout.GAIN_RULES), each with its code. */",
         "typedef enum {"]
@@ -196,10 +198,14 @@ def _key_entry(lay, section, key) -> str:
             allowed = tuple(float(a) for a in rng.allowed) + (0.0,) * (2 - n_allowed)
         else:
             lo, hi = rng.lo, rng.hi
+    optional = key.default is not None
+    default = (tuple(key.default) if key.count else (key.default,)) if optional else ()
+    default = tuple(float(x) for x in default) + (0.0,) * (2 - len(default))
     return (f'    {{"{section.name}", "{key.name}", {_KIND[key.kind]}, {key.count}, '
             f"offsetof({lay.c_struct}, {path}), {has}, {_c_double(lo)}, {_c_double(hi)}, "
             f"{n_allowed}, {{{_c_double(allowed[0])}, {_c_double(allowed[1])}}}, "
-            f'{_FORM[key.form]}, "{key.unit}"}},')
+            f'{_FORM[key.form]}, "{key.unit}", {int(optional)}, '
+            f"{{{_c_double(default[0])}, {_c_double(default[1])}}}}},")
 
 
 def render_source() -> str:

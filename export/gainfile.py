@@ -151,6 +151,34 @@ def model_sections(params: FiveBarParams) -> dict:
     return {"model": model, "actuators": dict(d["actuators"])}
 
 
+def drive_section(params: FiveBarParams) -> dict:
+    """[drive] of a FiveBarParams: latency [s] and current-loop time constants [s]; empty when
+    both are zero (the ideal drive's file is then as it was before the section existed)."""
+    d = params.drive
+    latency = float(np.asarray(d.latency, dtype=float))
+    tc = _floats(d.current_time_constant)
+    if latency == 0.0 and tc == [0.0, 0.0]:
+        return {}
+    return {"latency": latency, "current_time_constant": tc}
+
+
+def with_defaults(doc: dict, file_layout=spec_layout.GAIN_FILE) -> dict:
+    """``doc`` with every absent optional key (``Key.default``) filled in, sections in the
+    layout's order: what the loaders see."""
+    out = {}
+    for section in file_layout.sections:
+        given = doc.get(section.name, {})
+        keys = {}
+        for key in section.keys:
+            if key.name in given:
+                keys[key.name] = given[key.name]
+            elif key.default is not None:
+                keys[key.name] = list(key.default) if key.count else key.default
+        if keys or section.name in doc:
+            out[section.name] = keys
+    return out
+
+
 def robot_section(name: str, sections: dict) -> dict:
     """[robot] of a file whose model and actuators are ``sections``'."""
     return {"name": name, "model_sha256": spec_layout.model_sha256(sections)}
@@ -183,7 +211,10 @@ def gain_file_sections(gf: GainFile) -> dict:
         "limits": _limits_section(gf.limits),
         **models,
     }
-    assert list(sections) == list(GAIN_LAYOUT), "gain_file_sections: the layout changed"
+    drive = drive_section(gf.params)
+    if drive:
+        sections["drive"] = drive
+    assert list(sections) == [s for s in GAIN_LAYOUT if s in sections], "the layout changed"
     return sections
 
 
@@ -378,9 +409,11 @@ def _parse_common(data, schema, layout):
             if key not in spec:
                 raise GainFileError("FB_ERR_UNKNOWN_KEY", f"'{key}' in [{name}]")
             _check_type(name, key, value, *spec[key])
+    optional = {(s.name, k.name) for s in _FILES[schema].sections for k in s.keys
+                if k.default is not None}
     for name, spec in layout.items():
         for key in spec:
-            if key not in doc.get(name, {}):
+            if key not in doc.get(name, {}) and (name, key) not in optional:
                 raise GainFileError("FB_ERR_MISSING_KEY", f"{name}.{key}")
     checksum = doc.get("checksum", {})
     if set(checksum) - {"sha256"}:
@@ -397,7 +430,7 @@ def _parse_common(data, schema, layout):
     if actual != given:
         raise GainFileError("FB_ERR_CHECKSUM", f"sha256 of the file is {actual[:12]}..., the "
                             f"file says {given[:12]}... (edited?)")
-    return text, body, given, doc
+    return text, body, given, with_defaults(doc, _FILES[schema])
 
 
 _DECIMAL = re.compile(r"[+-]?(inf|nan|(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?)$")
@@ -572,11 +605,21 @@ def _config(doc) -> ControllerConfig:
                             saturate=bool(c["saturate"]))
 
 
+def _rule_drive_latency(doc, _):
+    latency, rate = doc["drive"]["latency"], doc["controller"]["rate_hz"]
+    if latency * rate > 1.0:
+        raise _invalid(f"drive.latency = {latency:g} s is more than one period at {rate:g} Hz "
+                       "(whole ticks are controller.delay_ticks)")
+
+
 def _rule_sampled_data_stability(doc, _):
     from fivebar_jax.control import stability
 
     config = _config(doc)
-    ok = stability.joints_stable(_gains(doc), config, spec_layout.SAMPLED_DATA_MIN_DECAY_RATE)
+    drive = doc["drive"]
+    ok = stability.joints_stable_with_drive(_gains(doc), config, drive["latency"],
+                                            drive["current_time_constant"],
+                                            spec_layout.SAMPLED_DATA_MIN_DECAY_RATE)
     for j in range(2):
         if not ok[j]:
             g = doc["gains"]
@@ -584,7 +627,8 @@ def _rule_sampled_data_stability(doc, _):
                 "FB_ERR_SAMPLED_DATA_UNSTABLE",
                 f"joint {(2, 5)[j]}: kp {g['kp'][j]:g}, kv {g['kv'][j]:g}, ki {g['ki'][j]:g} "
                 f"unstable at {config.rate_hz:g} Hz (delay {config.delay_ticks}, cut-off "
-                f"{config.velocity_cutoff_hz or 0:g} Hz): a discrete pole beyond "
+                f"{config.velocity_cutoff_hz or 0:g} Hz, latency {drive['latency']:g} s, "
+                f"current loop {drive['current_time_constant'][j]:g} s): a discrete pole beyond "
                 f"{stability.max_spectral_radius(config, spec_layout.SAMPLED_DATA_MIN_DECAY_RATE):.9f}")
 
 
@@ -600,13 +644,15 @@ RULES = {"finite": _rule_finite, "gain_signs": _rule_gain_signs,
          "continuous_stability": _rule_continuous_stability, "rating": _rule_rating,
          "ranges": _rule_ranges, "geometry": _rule_geometry,
          "saturation_on": _rule_saturation_on, "rate_matches_tuning": _rule_rate_matches_tuning,
-         "sampled_data_stability": _rule_sampled_data_stability, "model_hash": _rule_model_hash}
+         "drive_latency": _rule_drive_latency, "sampled_data_stability": _rule_sampled_data_stability, "model_hash": _rule_model_hash}
 assert set(RULES) == {r.name for r in spec_layout.GAIN_RULES}, "a rule of the spec lacks code"
 
 
 def validate_sections(doc: dict, file_layout=spec_layout.GAIN_FILE) -> None:
     """The file's rules (``file_layout.rules``) in order, first refusal wins: GainFileError
-    with the rule's code. ``doc``: {section: {key: value}} of well-typed values."""
+    with the rule's code. ``doc``: {section: {key: value}} of well-typed values (absent
+    optional keys read as their defaults)."""
+    doc = with_defaults(doc, file_layout)
     for rule in file_layout.rules:
         RULES[rule.name](doc, file_layout)
 
@@ -617,6 +663,10 @@ def _invalid(msg):
 
 def _params_from_sections(doc: dict) -> FiveBarParams:
     d = {"schema": "fivebar-params/1", **doc["model"], "actuators": doc["actuators"]}
+    drive = doc.get("drive", {})
+    if drive and (drive["latency"] != 0.0 or any(drive["current_time_constant"])):
+        d["drive"] = {"latency": drive["latency"],
+                      "current_time_constant": drive["current_time_constant"]}
     try:
         return params_from_dict(d)
     except ParamsError as exc:  # the rules above should have caught it first
@@ -659,7 +709,7 @@ def render_c_header(gf: GainFile, name: str = "FIVEBAR_GAINS") -> str:
     """A C header with the gain file's values as ``static const fb_gain_file NAME`` (C99
     designated initializers, members as the layout's c_path), for builds without a file
     system; check it at start-up with fb_validate_gain_file(&NAME, &err)."""
-    s = gain_file_sections(gf)
+    s = with_defaults(gain_file_sections(gf))  # every member, the ideal drive's too
     digest = _checksum_of(render_gain_file(gf))
     guard = f"{name}_H"
 
@@ -745,5 +795,5 @@ __all__ = [
     "render_robot_file", "check_robot", "render_c_header", "write_c_header",
     "render_ros2_yaml", "write_ros2_yaml", "render_sections", "stamp_checksum",
     "stability_margins", "summary", "gain_file_sections", "model_sections", "robot_section",
-    "validate_sections", "RULES",
+    "validate_sections", "RULES", "drive_section", "with_defaults",
 ]

@@ -2,7 +2,7 @@
 
     rt = build_runtime("build/runtime")                   # CMake + the C compiler -> fivebar-rt
     result = run_simulated("gains.toml", 10.0, "build/runtime", out_dir="out/rt")
-    result["tracking"]["max_error_rad"], result["loop"]["overruns"]
+    result["tracking"]["max_error_encoder_reading_rad"], result["loop"]["overruns"]
 
 ``eval_torques``, ``step_controller`` and ``model_terms`` pipe arrays through the ``fivebar-rt
 eval | step | model`` commands (CSV in, CSV out at 17 significant digits): the parity tests

@@ -15,21 +15,21 @@ inside the searched range.
 Logged motor angles and commanded torques of a rigid-model fit do not tell the other drive
 quantities (``NOT_IDENTIFIED``); a first-order current loop of time constant T_c lags like
 a latency of T_c at frequencies well below 1 / (2 pi T_c), so the latency estimate includes
-it. ``resonance_excitation`` gives a chirp to run on the robot (at standstill about a
-configuration) that would show the first transmission resonance in a link-side or
-accelerometer measurement.
+it. ``resonance_excitation`` gives a chirp to add to one motor's command while the position
+loop holds a configuration; ``resonance_from_response`` finds the first transmission
+resonance in the motor encoder's response to it (tests/test_identification_resonance.py:
+within 5 % of the linear model's on MuJoCo's compliant-drive robot).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 
+from fivebar_jax.identification import estimators as est_mod
 from fivebar_jax.identification import preprocess as pre
 from fivebar_jax.identification import regressor as reg
-from fivebar_jax.identification.standard import fold_groups
 
 IDENTIFIED_HALF_WIDTH = 0.25  # ticks: the 95 % half-width below which the latency counts
 Z95 = 1.959963984540054
@@ -72,43 +72,41 @@ class LatencyEstimate:
 
 class TorqueRows:
     """The IDIM right-hand side as a function of the latency: rows of the aligned, filtered
-    torque in ``problem``'s order (every sample's kept joints), minus what the latency-free
-    problem subtracted (the Stribeck part)."""
+    torque in ``eq``'s order (every sample's kept joints), minus what the latency-free
+    equations subtracted (the Stribeck part).
 
-    def __init__(self, logs, samples, problem, torque_timing: str):
-        self.logs, self.samples = logs, samples
+    tracks: per log (t (T,) [s], filtered torque (T, 2) [N m]) at the log's rate, covering
+    its samples (``preprocess.preprocess_chunks``' tracks)."""
+
+    def __init__(self, tracks, samples, eq, torque_timing: str):
+        self.tracks, self.samples = tracks, samples
         self.timing = torque_timing
-        self.filtered = [pre.smooth(log.tau, log.rate_hz, s.cutoff_hz, s.filter)
-                         for log, s in zip(logs, samples)]
-        self.offset = self._raw(0.0) - problem.y  # what build_problem subtracted
+        self.offset = self._raw(0.0) - eq.y  # what the equations subtracted
 
     def _raw(self, delay_s):
         out = []
-        for log, s, f in zip(self.logs, self.samples, self.filtered):
-            shift = pre.torque_shift(log.rate_hz, self.timing, delay_s)
-            out.append(pre.aligned_torque(log.t, f, shift, s.t)[s.keep])
+        for (t, f), s in zip(self.tracks, self.samples):
+            shift = pre.torque_shift(1.0 / float(t[1] - t[0]), self.timing, delay_s)
+            out.append(pre.aligned_torque(t, f, shift, s.t)[s.keep])
         return np.concatenate(out)
 
     def __call__(self, delay_s: float):
         return self._raw(delay_s) - self.offset
 
 
-def _reference_instruments(logs, samples, template, base, weights, p0):
+def _reference_instruments(samples, template, base, weights, p0):
     """Instruments (n, r + 1): the weighted base regressor along each log's reference at the
     kept samples, and the rate of the torque it predicts with base values ``p0`` (finite
-    differences over the decimated samples), in the problem's row order."""
+    differences over the decimated samples), in the equations' row order; weights (n,)."""
     cols, rates = [], []
-    for log, s in zip(logs, samples):
-        idx = np.arange(0, log.n, s.decimation)[:len(s.t)]
-        th, w, a = (jnp.asarray(np.asarray(x)[idx]) for x in log.reference)
-        y = base.columns(np.asarray(reg.regressor(template, th, w, a)))  # (N, 2, r)
+    for s in samples:
+        th, w, a = s.reference
+        y = base.columns(reg.regressor_rows(template, th, w, a))  # (N, 2, r)
         rate = np.gradient(y @ p0, s.t, axis=0)  # (N, 2)
         cols.append(y[s.keep])
         rates.append(rate[s.keep])
     return np.column_stack([np.concatenate(cols) * weights[:, None],
                             np.concatenate(rates) * weights])
-
-
 def _iv_solve(z, x, y):
     """Instrumental-variable solution of y = x theta + e with instruments z (n, k), k =
     x's columns: theta (k,), and its covariance sigma^2 (Z'X)^-1 Z'Z (X'Z)^-1."""
@@ -120,8 +118,9 @@ def _iv_solve(z, x, y):
     return theta, s2 * inv @ (z.T @ z) @ inv.T
 
 
-def estimate_latency(logs, samples, problem, base, weights, template,
-                     torque_timing: str = "zoh", iterations: int = 4, groups=None) -> tuple:
+def estimate_latency(samples, tracks, eq, base, weights, template,
+                     torque_timing: str = "zoh", iterations: int = 4,
+                     groups=None) -> LatencyEstimate:
     """Estimate the drive latency with the inertia and friction parameters.
 
     The model y(d) = Y p with y(d) the aligned torque at latency d is linearised about the
@@ -133,17 +132,19 @@ def estimate_latency(logs, samples, problem, base, weights, template,
     leave-one-log-out spread at the last linearisation. Logs without the reference columns
     give an estimate from least squares, reported but not used.
 
-    logs, samples: the fit's ``Log``s and their ``Samples`` (built at zero latency);
-    problem: ``estimators.build_problem`` of those samples; weights (n,): the WLS row
-    weights; template: the params the regressor uses. Returns (LatencyEstimate, rows) with
-    rows(delay_s) -> the problem's right-hand side at that latency."""
-    dt = 1.0 / logs[0].rate_hz
-    rows = TorqueRows(logs, samples, problem, torque_timing)
-    yb = base.columns(problem.Y) * weights[:, None]
-    p0 = np.linalg.lstsq(yb, problem.y * weights, rcond=None)[0]
-    have_ref = all(log.reference is not None for log in logs)
+    samples: each log's ``Samples`` (built at zero latency; with the reference, if logged),
+    or its first samples (the pipeline bounds them); tracks: each log's filtered torque at
+    its rate over those samples (``TorqueRows``); eq: ``estimators.equations`` of the
+    samples; weights (2,): the WLS weight of each joint's rows; template: the params the
+    regressor uses."""
+    dt = 1.0 / (1.0 / float(tracks[0][0][1] - tracks[0][0][0]))  # 1 / the log's rate_hz
+    rows = TorqueRows(tracks, samples, eq, torque_timing)
+    weights = np.asarray(weights)[eq.joint]
+    yb = base.columns(eq.Y) * weights[:, None]
+    p0 = np.linalg.lstsq(yb, eq.y * weights, rcond=None)[0]
+    have_ref = all(s.reference is not None for s in samples)
     if have_ref:
-        z = _reference_instruments(logs, samples, template, base, weights, p0)
+        z = _reference_instruments(samples, template, base, weights, p0)
     d = 0.0
     for _ in range(iterations):
         target = rows(d) * weights
@@ -154,7 +155,7 @@ def estimate_latency(logs, samples, problem, base, weights, template,
         d += float(theta[-1])
         if not (abs(d) < 10 * dt):
             break
-    groups = fold_groups(problem) if groups is None else np.asarray(groups)
+    groups = est_mod.fold_groups(eq) if groups is None else np.asarray(groups)
     labels = np.unique(groups)
     folds = []
     inst = z if have_ref else x
@@ -184,11 +185,10 @@ def estimate_latency(logs, samples, problem, base, weights, template,
     yb_res = lambda v: v - yb @ np.linalg.lstsq(yb, v, rcond=None)[0]  # noqa: E731
     rss0 = float(np.sum(yb_res(rows(0.0) * weights) ** 2))
     rss = float(np.sum(yb_res(rows(d) * weights) ** 2)) if finite else np.inf
-    est = LatencyEstimate(latency_s=float(d) if identified else None, estimate_s=float(d),
-                          std_s=std, jackknife_std_s=jack,
-                          ci95_s=(float(d - half), float(d + half)), identified=identified,
-                          reason=reason, rss_ratio=rss / rss0 if rss0 > 0 else 1.0)
-    return est, rows
+    return LatencyEstimate(latency_s=float(d) if identified else None, estimate_s=float(d),
+                           std_s=std, jackknife_std_s=jack,
+                           ci95_s=(float(d - half), float(d + half)), identified=identified,
+                           reason=reason, rss_ratio=rss / rss0 if rss0 > 0 else 1.0)
 
 
 def resonance_excitation(rate_hz: float = 1000.0, duration_s: float = 4.0,
@@ -211,3 +211,45 @@ def resonance_excitation(rate_hz: float = 1000.0, duration_s: float = 4.0,
     tau = np.zeros((len(t), 2))
     tau[:, joint] = amplitude_nm * taper * x
     return t, tau
+
+
+def resonance_from_response(excitation, theta_motor, rate_hz: float, f_range=(20.0, None),
+                            segment_s: float = 1.0, min_coherence: float = 0.5) -> dict:
+    """The first transmission resonance from a run of ``resonance_excitation`` on one joint:
+    the peak of the motor-side accelerance |omega^2 Theta(f) / E(f)| from the excitation to
+    the motor's encoder (Welch's H1 estimate, ``scipy.signal.csd`` over ``welch``), which a
+    two-inertia drive has at sqrt(stiffness (1 / J_motor + 1 / J_link)) / (2 pi).
+
+    excitation (N,) [N m]: the torque added to the command (the chirp itself: the whole
+    command would not do, the position loop feeds the encoder's quantisation back into it,
+    which makes it correlate with the angle); theta_motor (N,) [rad]: that motor's encoder
+    angle. Above the position loop's band the response is the drive's own. f_range [Hz]:
+    where to look (default from 20 Hz to rate / 4, the default chirp's end: where the chirp
+    has no power the ratio is noise); only bins whose coherence reaches ``min_coherence``
+    count (the encoder's quantisation swamps a weak response). Returns {"frequency_hz",
+    "peak_accelerance" [rad/s^2 per N m], "coherence" at the peak}.
+    """
+    import scipy.signal
+
+    tau = scipy.signal.detrend(np.asarray(excitation, dtype=float))
+    theta = scipy.signal.detrend(np.asarray(theta_motor, dtype=float))
+    nper = int(min(len(tau), round(segment_s * rate_hz)))
+    f, p_xy = scipy.signal.csd(tau, theta, fs=rate_hz, nperseg=nper)
+    _, p_xx = scipy.signal.welch(tau, fs=rate_hz, nperseg=nper)
+    _, coh = scipy.signal.coherence(tau, theta, fs=rate_hz, nperseg=nper)
+    accel = np.abs(p_xy / np.maximum(p_xx, 1e-300)) * (2.0 * np.pi * f) ** 2
+    lo, hi = f_range[0], rate_hz / 4.0 if f_range[1] is None else f_range[1]
+    band = (f >= lo) & (f <= hi) & (coh >= min_coherence)
+    if not band.any():
+        raise ValueError(f"no coherent frequency bin in {lo}-{hi} Hz; a larger chirp "
+                         "amplitude, a longer run or a wider range")
+    k = np.flatnonzero(band)[np.argmax(accel[band])]
+    # a parabola through the peak bin and its neighbours (log magnitude) refines the bin
+    freq = float(f[k])
+    if 0 < k < len(f) - 1:
+        y0, y1, y2 = np.log(accel[k - 1:k + 2])
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            freq += float(0.5 * (y0 - y2) / den * (f[1] - f[0]))
+    return {"frequency_hz": freq, "peak_accelerance": float(accel[k]),
+            "coherence": float(coh[k])}

@@ -133,12 +133,14 @@ def _closed_loop(plant, model, gains, ref, config):
 def simulate_log(plant, model: FiveBarParams, gains: Gains, config: ControllerConfig,
                  traj, torque_noise: float, rng):
     """One closed-loop run; returns (write_log columns, trace). The plant must be a pytree
-    plant (jit)."""
+    plant (jit). The trace's tau_applied is what the plant received: the saturated command
+    plus the drive's noise (the log has the command only)."""
     ref = traj.reference
     noise = jnp.asarray(rng.normal(0.0, torque_noise, size=np.shape(ref[0])))
     trace, summary = _closed_loop(NoisyActuator(plant, noise), model, gains, ref, config)
     if bool(summary.failed):
         raise RuntimeError("simulate_log: the closed loop failed (diverged or singular)")
+    trace = trace.replace(tau_applied=trace.tau_applied + noise)
     th_m, tau = np.asarray(trace.theta_measured), np.asarray(trace.tau_sat)
     cols = {"t": np.asarray(traj.t), "theta2": th_m[:, 0], "theta5": th_m[:, 1],
             "tau2": tau[:, 0], "tau5": tau[:, 1],
@@ -154,14 +156,16 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
                   rate_hz: float = 1000.0, torque_noise: float = TORQUE_NOISE,
                   model: FiveBarParams | None = None, gains: Gains | None = None,
                   config: ControllerConfig | None = None, excitation: dict | None = None,
-                  progress=None) -> list:
+                  progress=None, traces: list | None = None) -> list:
     """Write ``n_runs`` logs ``run_{k}.csv`` (+ sidecar ``run_{k}.json``) of ``duration`` s
     at ``rate_hz`` into ``out_dir``, and ``truth.json`` (the plant's params, if it has them).
 
     plant: any pytree plant (default ``default_plant()``: the hidden robot, analytic);
     model/gains/config: the controller (default ``cad_prior()``, ``default_gains()``,
     ``default_config()``); excitation: keyword arguments of ``random_excitation`` (e.g.
-    base_frequency, amplitude). Returns the CSV paths.
+    base_frequency, amplitude); traces: a list that, if given, receives each run's
+    ``rollout.Trace`` (the true motion and applied torque, for benchmarks). Returns the CSV
+    paths.
     """
     plant = default_plant() if plant is None else plant
     model = cad_prior() if model is None else model
@@ -174,7 +178,9 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
     runs = range(n_runs) if progress is None else progress(range(n_runs), desc="generate")
     for k in runs:
         traj, (theta0, a, b) = random_excitation(model, t, rng, **(excitation or {}))
-        cols, _ = simulate_log(plant, model, gains, config, traj, torque_noise, rng)
+        cols, trace = simulate_log(plant, model, gains, config, traj, torque_noise, rng)
+        if traces is not None:
+            traces.append(trace)
         meta = {
             "source": "fivebar_jax.identification.generate", "rate_hz": rate_hz,
             "units": "SI", "robot_id": f"hidden-robot/{type(plant).__name__}",
@@ -194,3 +200,22 @@ def generate_logs(out_dir, plant=None, n_runs: int = 4, duration: float = 8.0, s
         save_params(truth, os.path.join(out_dir, TRUTH_FILE),
                     extra={"what": "hidden robot of the generated logs"})
     return paths
+
+
+def write_repeated_log(path, rows: int | None, run_csv) -> int:
+    """A long log at ``path``: the columns t, theta2, theta5, tau2, tau5 (``%.10g``) of the
+    generated log ``run_csv`` repeated until ``rows`` rows (None: the run once), its time
+    running on at the 1 kHz tick (what the memory checks of a long ``fivebar identify`` read).
+    Returns the rows written."""
+    from fivebar_jax.identification.logio import _parse_csv
+
+    names, data, _ = _parse_csv(run_csv)
+    columns = data[:, [names.index(c) for c in ("theta2", "theta5", "tau2", "tau5")]]
+    rows = len(columns) if rows is None else rows
+    with open(path, "w") as f:
+        f.write("t,theta2,theta5,tau2,tau5\n")
+        for k in range(0, rows, len(columns)):
+            m = min(len(columns), rows - k)
+            np.savetxt(f, np.column_stack([(k + np.arange(m)) * 1e-3, columns[:m]]),
+                       delimiter=",", fmt="%.10g")
+    return rows

@@ -1,17 +1,9 @@
 """The dynamics as a linear function of the standard parameters, and its base parameters.
 
-Standard parameter vector ``pi`` (22,), SI units, in this order:
-
-* per link k = 2, 3, 4, 5: ``m{k}`` [kg], ``hx{k}``, ``hy{k}`` [kg m] (first moments about the
-  link's proximal joint in the link frame: x along the link, y at +90 deg), ``izz{k}``
-  [kg m^2] (moment of inertia about the proximal joint);
-* per actuated joint j = 2, 5: ``ia{j}`` armature [kg m^2], ``fv{j}`` viscous [N m s/rad],
-  ``fc{j}`` Coulomb [N m].
-
-``FiveBarParams`` -> ``pi`` folds the payload point mass at P into link 3 (P is link 3's distal
-end), so ``params_from_vector`` returns ``payload_mass = 0``; the dynamics are the same.
-The Stribeck term and the tanh smoothing of Coulomb friction are not in ``pi``: they are taken
-from the template params (``identification.estimators.fit_friction_nonlinear`` fits them).
+Standard parameter vector ``pi`` (22,), SI units, its order and its conversions to and from
+FiveBarParams: ``fivebar_jax.model.standard_vector`` (re-exported here). The Stribeck term and
+the tanh smoothing of Coulomb friction are not in ``pi``
+(``identification.estimators.fit_friction_nonlinear`` fits them).
 
 ``tau = Y(th, w, alpha) pi`` holds exactly (the model is linear in ``pi``); ``Y`` is built by
 forward-mode autodiff of ``fivebar_jax.inverse_dynamics`` through ``params_from_vector``.
@@ -19,7 +11,6 @@ forward-mode autodiff of ``fivebar_jax.inverse_dynamics`` through ``params_from_
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -28,17 +19,22 @@ import numpy as np
 import scipy.linalg
 
 from fivebar_jax.model import kinematics as kin
-from fivebar_jax.model.friction import friction_torque
 from fivebar_jax.model.dynamics import inverse_dynamics
+from fivebar_jax.model.friction import friction_torque, without_friction
 from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.traced import persistent_jit
 
-LINKS = (2, 3, 4, 5)
-JOINTS = (2, 5)
-PARAM_NAMES = tuple(
-    [f"{q}{k}" for k in LINKS for q in ("m", "hx", "hy", "izz")]
-    + [f"{q}{j}" for j in JOINTS for q in ("ia", "fv", "fc")]
+# the vector's layout and conversions live in model/ (Monte Carlo draws plants in it too)
+from fivebar_jax.model.standard_vector import (  # noqa: F401 (re-exported)
+    JOINT_PARAMS,
+    JOINTS,
+    LINKS,
+    N_PARAMS,
+    PARAM_NAMES,
+    params_from_vector,
+    vector_from_params,
 )
-N_PARAMS = len(PARAM_NAMES)  # 22
+
 _IDX = {n: i for i, n in enumerate(PARAM_NAMES)}
 
 
@@ -53,43 +49,6 @@ def link_slice(k: int) -> slice:
     return slice(i, i + 4)
 
 
-def vector_from_params(p: FiveBarParams):
-    """Standard parameters (22,) of ``p``; the payload at P is folded into link 3."""
-    m, r, beta, izz_c = p.mass, p.com_distance, p.com_angle, p.inertia
-    hx, hy = m * r * jnp.cos(beta), m * r * jnp.sin(beta)
-    izz = izz_c + m * r**2
-    mp, l3 = p.payload_mass, p.lengths[2]
-    fold = jnp.array([0.0, 1.0, 0.0, 0.0])  # link 3 only
-    m = m + fold * mp
-    hx = hx + fold * mp * l3
-    izz = izz + fold * mp * l3**2
-    links = jnp.stack([m, hx, hy, izz], axis=-1).reshape(-1)  # (16,) link-major
-    a = p.actuators
-    joints = jnp.stack([a.armature, a.viscous, a.coulomb], axis=-1).reshape(-1)  # (6,)
-    return jnp.concatenate([links, joints])
-
-
-def params_from_vector(pi, template: FiveBarParams) -> FiveBarParams:
-    """FiveBarParams with the inertia and friction of ``pi`` (22,) and everything else
-    (geometry, gravity, drive-train data, Stribeck, smoothing) of ``template``.
-
-    Needs every link mass > 0. Gives payload_mass = 0 (the payload lives in link 3).
-    """
-    pi = jnp.asarray(pi)
-    links = pi[:16].reshape(4, 4)
-    m, hx, hy, izz = links[:, 0], links[:, 1], links[:, 2], links[:, 3]
-    joints = pi[16:].reshape(2, 3)
-    h2 = hx**2 + hy**2
-    # sqrt has an infinite derivative at 0; the safe form keeps jacfwd finite when hy = hx = 0.
-    safe = jnp.where(h2 > 0, h2, 1.0)
-    r = jnp.where(h2 > 0, jnp.sqrt(safe), 0.0) / m
-    beta = jnp.where(h2 > 0, jnp.arctan2(hy, jnp.where(h2 > 0, hx, 1.0)), 0.0)
-    a = dataclasses.replace(template.actuators, armature=joints[:, 0], viscous=joints[:, 1],
-                            coulomb=joints[:, 2])
-    return template.replace(mass=m, inertia=izz - h2 / m, com_distance=r, com_angle=beta,
-                            payload_mass=jnp.zeros_like(template.payload_mass), actuators=a)
-
-
 def _linearisation_point(template: FiveBarParams):
     """A point with every mass > 0 and nonzero first moments: jacfwd is exact there."""
     pi = vector_from_params(template)
@@ -100,8 +59,7 @@ def _linearisation_point(template: FiveBarParams):
     return pi
 
 
-@jax.jit
-def regressor(template: FiveBarParams, th, w, alpha):
+def _regressor(template: FiveBarParams, th, w, alpha):
     """Y (..., 2, 22) with tau = Y @ pi for motion (th, w, alpha), each (..., 2).
 
     The template gives geometry, gravity, Stribeck and the Coulomb smoothing.
@@ -119,19 +77,63 @@ def regressor(template: FiveBarParams, th, w, alpha):
     return fn(th, w, alpha)
 
 
+# jitted, its traced program kept across processes (``fivebar_jax.traced``): every identify
+# evaluates it, and tracing jacfwd through the inverse dynamics costs more than running it.
+# The template is an argument, so the function closes over no array.
+regressor = persistent_jit(_regressor, ())
+regressor.__doc__ = _regressor.__doc__
+
+
+REGRESSOR_BLOCK = 8192  # samples per regressor call: autodiff intermediates stay this size
+
+
+def regressor_rows(template: FiveBarParams, th, w, alpha, block: int | None = None,
+                   pad_to: int | None = None):
+    """``regressor`` of N samples (th, w, alpha each (N, 2)), ``block`` (default
+    ``REGRESSOR_BLOCK``) samples at a time
+    (the last block padded with its first sample, so one compiled program serves every
+    block): jacfwd's intermediates are those of a block, not of the log. pad_to: N < block
+    samples are padded to this many (at most a block), so that pieces of a log shorter
+    than a window share the windows' program; without it to the next power of two (at most
+    a block), so that short batches of nearby sizes (a short log's pieces, the latency's
+    samples, ``base_parameters``' motions) share one program. Returns a numpy (N, 2, 22)
+    array equal to ``regressor`` of the whole batch (each sample's rows are computed on
+    their own: the padding does not change them)."""
+    block = REGRESSOR_BLOCK if block is None else int(block)
+    th, w, alpha = (np.asarray(x, dtype=float) for x in (th, w, alpha))
+    n = len(th)
+    if n <= block:
+        m = min(max(n, int(pad_to) if pad_to is not None else 1 << max(n - 1, 0).bit_length()),
+                block)
+        if m > n:
+            th, w, alpha = (np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
+                            for x in (th, w, alpha))
+        return np.asarray(regressor(template, jnp.asarray(th), jnp.asarray(w),
+                                    jnp.asarray(alpha)))[:n]
+    out = np.empty((n, 2, N_PARAMS))
+    for k in range(0, n, block):
+        part = [x[k:k + block] for x in (th, w, alpha)]
+        m = len(part[0])
+        if m < block:
+            part = [np.concatenate([x, np.repeat(x[:1], block - m, axis=0)]) for x in part]
+        out[k:k + m] = np.asarray(regressor(template, *map(jnp.asarray, part)))[:m]
+    return out
+
+
 def stribeck_torque(template: FiveBarParams, w):
     """The part of the friction not in pi (the Stribeck bump), (..., 2): subtract it from
     the measured torque before least squares. Zero when stribeck_static = 0."""
-    a = template.actuators
-    return friction_torque(a.replace(viscous=jnp.zeros_like(a.viscous),
-                                      coulomb=jnp.zeros_like(a.coulomb)), w)
+    linear = [name for _, name in JOINT_PARAMS[1:]]
+    return friction_torque(without_friction(template.actuators, linear), w)
 
 
-@jax.jit
-def _ik_and_measures(template, xy):
+def _ik_and_measures_fn(template, xy):
     th = kin.inverse_kinematics(template, xy)
     s = kin.singularity_measures(template, th)
     return th, s.type1, s.type2
+
+
+_ik_and_measures = persistent_jit(_ik_and_measures_fn, ())  # closes over no array
 
 
 def random_motion(template: FiveBarParams, n: int, seed: int = 0, margin: float = 0.15):
@@ -154,9 +156,9 @@ def random_motion(template: FiveBarParams, n: int, seed: int = 0, margin: float 
 # Order in which columns are offered as base parameters: the first independent column of a
 # dependent group becomes its representative, so drive-train terms and the proximal links'
 # inertia come first (their base parameters read as "armature + link inertia + ...").
-_PREFERENCE = ("ia2", "ia5", "fv2", "fv5", "fc2", "fc5",
-               "hx2", "hy2", "hx5", "hy5", "hx3", "hy3", "hx4", "hy4",
-               "izz3", "izz4", "m3", "m4", "izz2", "izz5", "m2", "m5")
+_PREFERENCE = tuple(f"{q}{j}" for q, _ in JOINT_PARAMS for j in JOINTS) + (
+    "hx2", "hy2", "hx5", "hy5", "hx3", "hy3", "hx4", "hy4",
+    "izz3", "izz4", "m3", "m4", "izz2", "izz5", "m2", "m5")
 
 
 class BaseParameters(NamedTuple):
@@ -230,7 +232,7 @@ def base_parameters(template: FiveBarParams, n_samples: int = 400, seed: int = 0
     over random motions, columns in ``_PREFERENCE`` order; a column whose R diagonal is below
     rtol (relative) depends on the earlier ones. K by least squares, checked to be exact."""
     th, w, alpha = random_motion(template, n_samples, seed)
-    y = np.asarray(regressor(template, th, w, alpha)).reshape(-1, N_PARAMS)
+    y = regressor_rows(template, th, w, alpha).reshape(-1, N_PARAMS)
     order = np.array([_IDX[n] for n in _PREFERENCE])
     norms = np.linalg.norm(y, axis=0)
     zero = norms <= 1e-12 * norms.max()

@@ -29,6 +29,7 @@ import cvxpy as cp
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.identification import estimators as est
 from fivebar_jax.identification import regressor as reg
+from fivebar_jax.identification.polish import polish as kkt_polish
 
 DISTANCES = ("entropic", "frobenius")
 CORRELATION_FLAG = 0.95  # |correlation| above which two estimates are flagged as entangled
@@ -49,11 +50,44 @@ def _pseudo(p):
     return np.array([[izz, hx, hy], [hx, m, 0.0], [hy, 0.0, m]])
 
 
-def _base_equality(base, x, scale, pi_base):
-    """B @ (scale * x) == pi_base, each row normalised for the solver."""
+def _base_equality_rows(base, scale, pi_base):
+    """(a (r, 22), b (r,)) with a @ x == b meaning B @ (scale * x) == pi_base, each row
+    normalised for the solver."""
     bs = base.matrix * scale[None, :]
     norm = np.linalg.norm(bs, axis=1)
-    return (bs / norm[:, None]) @ x == np.asarray(pi_base) / norm
+    return bs / norm[:, None], np.asarray(pi_base) / norm
+
+
+def _squares(idx, x0):
+    """(idx, gradient, Hessian) of sum((x[idx] - x0[idx])^2); idx a list of indices."""
+    c = np.asarray(x0)[idx]
+    return idx, (lambda z: 2.0 * (z - c)), (lambda z: 2.0 * np.eye(len(c)))
+
+
+def _log_det_divergence(sl, s, scale, w):
+    """(indices, gradient, Hessian) in the link's scaled (m, hx, hy, izz) of
+    tr(w Js) - log det Js, Js = S J(scale * x) S (``_pseudo``), S = diag(s): each x_i enters
+    Js as x_i E_i, so the gradient is tr(w E_i) - tr(Js^-1 E_i) and the Hessian
+    tr(Js^-1 E_i Js^-1 E_j)."""
+    sc = scale[sl]
+    basis = np.zeros((4, 3, 3))
+    basis[0, 1, 1] = basis[0, 2, 2] = sc[0]
+    basis[1, 0, 1] = basis[1, 1, 0] = sc[1]
+    basis[2, 0, 2] = basis[2, 2, 0] = sc[2]
+    basis[3, 0, 0] = sc[3]
+    basis = basis * np.outer(s, s)[None]
+
+    def js_inv(z):
+        return np.linalg.inv(np.einsum("i,ijk->jk", z, basis))
+
+    def grad(z):
+        return np.einsum("jk,ikj->i", w - js_inv(z), basis)
+
+    def hess(z):
+        a = np.einsum("jk,ikl->ijl", js_inv(z), basis)  # Js^-1 E_i
+        return np.einsum("ijl,mlj->im", a, a)
+
+    return list(range(sl.start, sl.stop)), grad, hess
 
 
 def closest_standard(base, pi_base, prior_pi, template: FiveBarParams,
@@ -73,8 +107,11 @@ def closest_standard(base, pi_base, prior_pi, template: FiveBarParams,
     x0 = prior_pi / scale
     pi = cp.multiply(scale, x)
     cons, pseudos = est.consistency_constraints(pi, min_mass)
-    cons.append(_base_equality(base, x, scale, pi_base))
+    a_eq, b_eq = _base_equality_rows(base, scale, pi_base)
+    cons.append(a_eq @ x == b_eq)
     terms = []
+    # the same distance for the polish, in numpy: per term (indices, gradient, Hessian)
+    derivatives = []
     for k in reg.LINKS:
         sl = reg.link_slice(k)
         j0 = _pseudo(prior_pi[sl])
@@ -85,24 +122,46 @@ def closest_standard(base, pi_base, prior_pi, template: FiveBarParams,
             j0s = s[:, None] * j0 * s[None, :]
             js = cp.multiply(np.outer(s, s), pseudos[k])
             terms.append(cp.trace(np.linalg.inv(j0s) @ js) - cp.log_det(js))
+            derivatives.append(_log_det_divergence(sl, s, scale, np.linalg.inv(j0s)))
         else:
             terms.append(cp.sum_squares(x[sl] - x0[sl]))
+            derivatives.append(_squares(list(range(sl.start, sl.stop)), x0))
     for j in reg.JOINTS:
-        for q in ("ia", "fv", "fc"):
+        for q, _ in reg.JOINT_PARAMS:
             i = reg.index(f"{q}{j}")
             if distance == "entropic" and x0[i] > 0:
                 terms.append(x[i] / x0[i] - cp.log(x[i]))
+                derivatives.append(([i], lambda z, c=x0[i]: 1.0 / c - 1.0 / z,
+                                    lambda z: np.diag(1.0 / z**2)))
             else:
                 terms.append(cp.square(x[i] - x0[i]))
+                derivatives.append(_squares([i], x0))
     prob = cp.Problem(cp.Minimize(cp.sum(cp.hstack(terms))), cons)
     status, used = est.solve_with_fallback(prob, solver, _OPTIONS)
     if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
         raise ValueError(f"closest standard parameters: solver status {status} (base values "
                          "not reachable by a physically consistent robot?)")
-    out = est.clean_consistent(np.asarray(x.value) * scale)
+
+    def grad(z):
+        g = np.zeros_like(z)
+        for idx, d, _ in derivatives:
+            g[idx] += d(z[idx])
+        return g
+
+    def hess(z):
+        h = np.zeros((len(z), len(z)))
+        for idx, _, d2 in derivatives:
+            h[np.ix_(idx, idx)] += d2(z[idx])
+        return h
+
+    # the solver's last digits (the exponential cones stop at ~1e-10 gaps): Newton on the KKT
+    # system of the base equality and the active constraints
+    x_opt, polished = kkt_polish(np.asarray(x.value), grad, hess, scale, min_mass=min_mass,
+                                 a_eq=a_eq, b_eq=b_eq)
+    out = est.clean_consistent(x_opt * scale)
     shift = float(np.max(np.abs(base.matrix @ out - pi_base)
                          / np.maximum(np.abs(pi_base), 1e-12 + 1e-9 * np.abs(pi_base).max())))
-    return out, {"distance": distance, "solver": used, "status": status,
+    return out, {"distance": distance, "solver": used, "status": status, "polished": polished,
                  "base_mismatch_rel": shift}
 
 
@@ -132,7 +191,6 @@ def feasible_ranges(base, pi_base, prior_pi, template: FiveBarParams, names,
     x = cp.Variable(reg.N_PARAMS)
     c = cp.Parameter(reg.N_PARAMS)
     cons, _ = est.consistency_constraints(cp.multiply(scale, x), min_mass)
-    cons.append(_base_equality(base, x, scale, pi_base))
     prob = cp.Problem(cp.Minimize(c @ x), cons)
     out = {}
     for name in names:
@@ -140,7 +198,10 @@ def feasible_ranges(base, pi_base, prior_pi, template: FiveBarParams, names,
         ends = []
         for sign in (1.0, -1.0):
             c.value = sign * np.eye(reg.N_PARAMS)[i]
-            status, _ = est.solve_with_fallback(prob, solver, _OPTIONS)
+            # an unbounded side is an answer: no fallback solver (SCS after Clarabel would
+            # also make cvxpy canonicalise the problem anew for each solver switch)
+            status, _ = est.solve_with_fallback(prob, solver, _OPTIONS,
+                                                conclusive=(cp.UNBOUNDED,))
             if status in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE):
                 ends.append(-sign * np.inf)
             elif status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
@@ -151,33 +212,21 @@ def feasible_ranges(base, pi_base, prior_pi, template: FiveBarParams, names,
     return out
 
 
-def fold_groups(problem, n_blocks: int = 4) -> np.ndarray:
-    """(n,) group label of each equation for the jackknife: the log it comes from when there
-    are >= 3 logs, else ``n_blocks`` contiguous blocks of each log."""
-    run = np.asarray(problem.run)
-    if len(np.unique(run)) >= 3:
-        return run
-    groups = np.empty_like(run)
-    for r in np.unique(run):
-        idx = np.flatnonzero(run == r)
-        groups[idx] = r * n_blocks + (np.arange(len(idx)) * n_blocks) // len(idx)
-    return groups
-
-
-def jackknife(problem, base, weights, groups=None):
+def jackknife(problem, base, weights):
     """Leave-one-group-out weighted LS refits of the base parameters, from per-group normal
     equations (columns scaled to unit norm, so the Gram matrices stay well conditioned).
 
+    problem: ``estimators.Problem`` (its fold groups); weights (2,): each joint's row weight.
     Returns (estimates (g, r), jackknife standard error (r,), labels (g,))."""
-    groups = fold_groups(problem) if groups is None else np.asarray(groups)
-    labels = np.unique(groups)
-    a = base.columns(problem.Y) * weights[:, None]
-    b = problem.y * weights
-    col = np.linalg.norm(a, axis=0)
+    labels = np.unique(problem.labels)
+    cols = np.append(base.independent, reg.N_PARAMS)
+    parts = [problem.stacked(weights, np.flatnonzero(problem.labels == g))[:, cols]
+             for g in labels]
+    col = np.sqrt(sum(np.sum(p[:, :-1] ** 2, axis=0) for p in parts))
     col[col == 0] = 1.0
-    a = a / col
-    grams = np.stack([a[groups == g].T @ a[groups == g] for g in labels])
-    rhs = np.stack([a[groups == g].T @ b[groups == g] for g in labels])
+    parts = [np.column_stack([p[:, :-1] / col, p[:, -1]]) for p in parts]
+    grams = np.stack([p[:, :-1].T @ p[:, :-1] for p in parts])
+    rhs = np.stack([p[:, :-1].T @ p[:, -1] for p in parts])
     total_g, total_r = grams.sum(0), rhs.sum(0)
     fits = np.stack([np.linalg.solve(total_g - g_, total_r - r_)
                      for g_, r_ in zip(grams, rhs)]) / col
@@ -205,7 +254,7 @@ def parameter_report(problem, base, ls, pi_fit, prior_pi, template: FiveBarParam
     """The readable identification.
 
     problem: the IDIM equations (``estimators.Problem``); ls: the weighted LS result (its
-    covariance and row weights); pi_fit: the physically consistent estimate whose base
+    covariance and per-joint row weights); pi_fit: the physically consistent estimate whose base
     values are reported (LMI or output error); prior_pi: CAD values (22,).
     Returns (pi_readable (22,), report dict) where pi_readable has pi_fit's base values and
     is nearest the prior, and the report holds "standard" (per parameter: value, prior,

@@ -41,7 +41,7 @@ def test_simulate_writes_log_plots_and_summary(tmp_path):
     (["--kv", "-1", "10"], "gains.kv: must be > 0"),
     (["--duration", "0"], "--duration must be > 0"),
     (["--plant-params", "BADFILE"], "no such file"),
-    (["--gains", "SCALARGAINS"], "kp must hold 2 values (joint 2, joint 5)"),
+    (["--gains", "SCALARGAINS"], "kp: expected a list of 2 numbers, got 100.0"),
 ])
 def test_simulate_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, message):
     out = tmp_path / "sim"

@@ -301,7 +301,7 @@ def test_fivebar_export_refuses_what_the_runtime_refuses(tmp_path, capsys, optio
 
 @pytest.mark.parametrize("gains_text, needle", [
     ('{"kp": [1.0, 1.0], "kv": [1.0, 1.0]}', "ki"),
-    ('{"kp": [1.0, 1.0], "kv": [1.0, 1.0], "ki": [0.0]}', "2 values"),
+    ('{"kp": [1.0, 1.0], "kv": [1.0, 1.0], "ki": [0.0]}', "ki: expected a list of 2 numbers"),
     ("not json", "JSON"),
 ])
 def test_fivebar_export_bad_gains_file(tmp_path, capsys, gains_text, needle):
@@ -431,3 +431,105 @@ def test_the_cross_reference_check_catches_a_stale_name():
     assert not _resolves("control.no_such_function", modules)
     assert _resolves("closed_form.solve2", modules) and _resolves("limits.stop_mode", modules)
     assert _resolves("ControllerConfig.filter_coefficient", modules)
+
+
+# ---- the drive in the gain file (issues 18 and 19) -------------------------------------------
+
+def _with_drive(latency=0.0, current_time_constant=(0.0, 0.0), **drive):
+    from fivebar_jax.model.drive import DriveParams
+
+    return _params().replace(drive=DriveParams(latency=np.asarray(latency),
+                                               current_time_constant=np.asarray(
+                                                   current_time_constant), **drive))
+
+
+def test_drive_round_trip_and_the_ideal_drive_writes_no_section(tmp_path):
+    gains = Gains(kp=jnp.array([100.0, 100.0]), kv=jnp.array([500.0, 500.0]),
+                  ki=jnp.array([10.0, 10.0]))
+    ideal = gfm.render_gain_file(gfm.make_gain_file(_params(), gains, provenance={}))
+    assert "[drive]" not in ideal
+    params = _with_drive(2e-4, (5e-4, 3e-4))
+    gf = gfm.make_gain_file(params, gains, provenance={})
+    text = gfm.render_gain_file(gf)
+    assert tomllib.loads(text)["drive"] == {"latency": 2e-4, "current_time_constant": [5e-4, 3e-4]}
+    # the drive is the only difference from the ideal robot's file (the model hash leaves it out)
+    strip = lambda t: t[:t.index("\n[checksum]")].split("\n# What the drive")[0].rstrip()  # noqa
+    assert strip(text) == strip(ideal)
+    back = gfm.parse_gain_file(text)
+    assert float(back.params.drive.latency) == 2e-4
+    assert np.asarray(back.params.drive.current_time_constant).tolist() == [5e-4, 3e-4]
+    assert gfm.render_gain_file(back) == text
+    # an explicit [drive] at the defaults reads as the ideal drive; absent keys too
+    sections = gfm.gain_file_sections(gf)
+    sections["drive"] = {"latency": 0.0}
+    back = gfm.parse_gain_file(gfm.render_sections(gfm.SCHEMA, sections))
+    assert np.asarray(back.params.drive.current_time_constant).tolist() == [0.0, 0.0]
+    assert gfm.render_gain_file(back) == ideal
+
+
+def test_latency_that_destabilises_the_gains_is_refused_by_the_writer():
+    """kv = 1000 at 1 kHz: stable without latency, unstable with 0.9 of a tick of it."""
+    gains = Gains(kp=jnp.array([100.0, 100.0]), kv=jnp.array([1000.0, 500.0]),
+                  ki=jnp.array([10.0, 10.0]))
+    gfm.make_gain_file(_params(), gains)
+    gfm.make_gain_file(_with_drive(0.5e-3), gains)
+    with pytest.raises(gfm.GainFileError) as info:
+        gfm.make_gain_file(_with_drive(0.9e-3), gains)
+    assert info.value.code == "FB_ERR_SAMPLED_DATA_UNSTABLE" and "joint 2" in str(info.value)
+    with pytest.raises(gfm.GainFileError) as info:
+        gfm.make_gain_file(_with_drive(1.5e-3), gains)  # more than a period
+    assert info.value.code == "FB_ERR_INVALID_VALUE"
+
+
+def test_fivebar_export_refuses_gains_the_drive_destabilises(tmp_path, capsys):
+    params = tmp_path / "params.json"
+    save_params(_with_drive(0.9e-3), params)
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"kp": [100.0, 100.0], "kv": [1000.0, 500.0], "ki": [10.0, 10.0]}))
+    out = tmp_path / "g.toml"
+    rc = cli.main(["export", "--params", str(params), "--gains", str(gains), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "[FB_ERR_SAMPLED_DATA_UNSTABLE]" in err and not out.exists()
+    save_params(_with_drive(0.2e-3, (5e-4, 5e-4)), params)
+    assert cli.main(["export", "--params", str(params), "--gains", str(gains),
+                     "--out", str(out)]) == 0
+    assert gfm.read_gain_file(out).params.drive.current_time_constant.tolist() == [5e-4, 5e-4]
+
+
+def test_drive_rule_agrees_with_the_margins_loop_built_by_discrete_plant():
+    """The validator's polynomial (stability.drive_characteristic_polynomial, modified
+    z-transform, in w = z - 1) against the eigenvalues of margins.joint_loop, whose plant
+    margins.discrete_plant builds from matrix exponentials: the same spectral radius on random
+    gains, rates, filters, delays, latencies and current loops; the same decision off the
+    boundary."""
+    import math
+
+    from fivebar_jax.control import margins as mg
+    from fivebar_jax.control import stability as st
+
+    rng = np.random.default_rng(18)
+    worst, decided = 0.0, 0
+    for _ in range(300):
+        cfg = ControllerConfig(rate_hz=float(rng.choice([250.0, 1000.0, 4000.0])),
+                               velocity_cutoff_hz=None if rng.random() < 0.5
+                               else 10 ** rng.uniform(1, 3), delay_ticks=int(rng.integers(0, 2)))
+        kv, kp = 10 ** rng.uniform(0, 3.3), 10 ** rng.uniform(0, 5.5)
+        ki = 0.0 if rng.random() < 0.2 else kv * kp * 10 ** rng.uniform(-3, -0.1)
+        f = float(rng.choice([0.0, 1.0, rng.uniform()]))
+        tc = float(rng.choice([0.0, 10 ** rng.uniform(-5, -2)]))
+        jd = mg.JointDrive(j_motor=0.0, j_link=1.0, m_hat=1.0, current_time_constant=tc,
+                           latency=f * cfg.dt)
+        poles = np.linalg.eigvals(mg.joint_loop(kp, kv, ki, jd, cfg))
+        if ki == 0:  # margins keeps the unused integral's pole at z = 1
+            poles = np.delete(poles, np.argmin(np.abs(poles - 1.0)))
+        rho = np.max(np.abs(poles))
+        margin = st.drive_decay_margin(kp, kv, ki, cfg.dt, cfg.filter_coefficient,
+                                       cfg.delay_ticks, f, tc, 0.0)
+        worst = max(worst, abs(math.sqrt(1.0 + margin) - rho))
+        bound = st.max_spectral_radius(cfg)
+        if abs(rho / bound - 1.0) > 1e-9 and f + tc > 0:
+            g = Gains(kp=np.full(2, kp), kv=np.full(2, kv), ki=np.full(2, ki))
+            ok = st.joints_stable_with_drive(g, cfg, f * cfg.dt, tc)[0]
+            assert ok == (rho <= bound and st.continuous_stable(g))
+            decided += 1
+    assert worst < 1e-10 and decided > 150

@@ -6,6 +6,7 @@ build, and a bounded fuzzing run of the loader.
 
 The runtime is built once per module (Release) into a temporary folder."""
 
+import dataclasses
 import json
 import pathlib
 import re
@@ -35,10 +36,9 @@ REL = 1e-12
 
 
 @pytest.fixture(scope="module")
-def build(tmp_path_factory):
-    d = tmp_path_factory.mktemp("rt-release")
-    rt = runner.build_runtime(d)
-    return d, rt
+def build(release_runtime):
+    """(build folder, fivebar-rt) of the Release build (conftest's, shared with other files)."""
+    return release_runtime
 
 
 @pytest.fixture(scope="module")
@@ -328,7 +328,7 @@ def test_closed_loop_equals_jax_rollout_over_10s(build, tmp_path, variant, recor
         assert worst[name] <= 1e-9, (name, worst[name])
         tau_c = np.column_stack([log["tau2"], log["tau5"]])
         np.testing.assert_allclose(tau_c, np.asarray(trace.tau_applied), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(res["tracking"]["max_error_rad"],
+        np.testing.assert_allclose(res["tracking"]["max_error_encoder_reading_rad"],
                                    np.asarray(summary.max_error), rtol=1e-6)
     record_property("max_dtheta", worst)
     print(f"\nclosed loop ({variant}), 10 s: max |theta_C - theta_JAX| = {worst} rad")
@@ -352,8 +352,8 @@ def test_quantised_closed_loop_agrees_until_encoder_counts_differ(build, tmp_pat
     assert diff[:6000].max() <= 1e-9, diff[:6000].max()
     q = 2 * np.pi / 132000.0
     assert diff.max() < q
-    np.testing.assert_allclose(res["tracking"]["max_error_rad"], np.asarray(summary.max_error),
-                               rtol=0.2)
+    np.testing.assert_allclose(res["tracking"]["max_error_encoder_reading_rad"],
+                               np.asarray(summary.max_error), rtol=0.2)
 
 
 def test_run_log_is_an_identification_log(build, tmp_path):
@@ -382,6 +382,9 @@ def test_realtime_loop_statistics(build, tmp_path):
     assert loop["latency_ns"]["min"] >= 0 and loop["latency_ns"]["max"] >= loop["latency_ns"]["p50"]
     assert loop["overruns"] >= 0 and loop["tick_ns"]["p50"] > 0
     assert "overruns" in proc.stdout and "latency" in proc.stdout
+    # the tracking errors are of the encoder reading, and their keys say so
+    assert {"max_error_encoder_reading_rad", "rms_error_encoder_reading_rad"} <= set(s["tracking"])
+    assert "encoder reading" in proc.stdout
 
 
 def test_safe_state_on_lost_encoder(build, tmp_path):
@@ -452,8 +455,8 @@ def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
     ki = np.where(rng.random(n) < 0.2, 0.0, kv * kp * 10.0 ** rng.uniform(-6, 0, n))
     cutoff = np.where(rng.random(n) < 0.5, 0.0, 10.0 ** rng.uniform(1, 3.3, n))
     delay = rng.integers(0, 2, n).astype(float)
-    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay])
-    text = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks\n" + "\n".join(
+    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay, np.zeros(n), np.zeros(n)])
+    text = _STABILITY_HEADER + "\n".join(
         ",".join(repr(float(x)) for x in r) for r in rows) + "\n"
     proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
                           timeout=60, check=True)
@@ -472,6 +475,75 @@ def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
     clear = margin > 1e-8
     assert clear.mean() > 0.999
     assert np.array_equal(c[clear], py[clear]), np.flatnonzero(c[clear] != py[clear])[:10]
+
+
+_STABILITY_HEADER = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks,latency,current_time_constant\n"
+
+
+def test_drive_rule_in_c_equals_stability_joints_stable_with_drive(build):
+    """The sampled-data rule with the [drive] latency and current loop: C (fb_joint_drive_stable,
+    Aberth roots of the polynomial in w = z - 1) against Python
+    (stability.joints_stable_with_drive: np.roots polished by Newton steps) on 4,000 random
+    rows across the boundary."""
+    from fivebar_jax.control import stability
+
+    _, rt = build
+    rng = np.random.default_rng(1819)
+    n = 4000
+    rate = rng.choice([250.0, 1000.0, 4000.0], n)
+    kv = 10.0 ** rng.uniform(0, 3.5, n)
+    kp = 10.0 ** rng.uniform(0, 6, n)
+    ki = np.where(rng.random(n) < 0.2, 0.0, kv * kp * 10.0 ** rng.uniform(-4, 0, n))
+    cutoff = np.where(rng.random(n) < 0.5, 0.0, 10.0 ** rng.uniform(1, 3, n))
+    delay = rng.integers(0, 2, n).astype(float)
+    latency = rng.uniform(0, 1, n) / rate * (rng.random(n) < 0.8)
+    tc = np.where(rng.random(n) < 0.3, 0.0, 10.0 ** rng.uniform(-5, -2, n))
+    latency[(latency == 0) & (tc == 0)] = 0.5 / rate[(latency == 0) & (tc == 0)]
+    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay, latency, tc])
+    text = _STABILITY_HEADER + "\n".join(",".join(repr(float(x)) for x in r) for r in rows) + "\n"
+    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
+                          timeout=60, check=True)
+    c = np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
+    py, margin = np.zeros(n, bool), np.zeros(n)
+    for i in range(n):
+        cfg = ctl.ControllerConfig(rate_hz=rate[i], velocity_cutoff_hz=cutoff[i] or None,
+                                   delay_ticks=int(delay[i]))
+        g = ctl.Gains(kp=np.full(2, kp[i]), kv=np.full(2, kv[i]), ki=np.full(2, ki[i]))
+        py[i] = stability.joints_stable_with_drive(g, cfg, latency[i], tc[i])[0] and (
+            ki[i] < kv[i] * kp[i])
+        margin[i] = abs(stability.drive_decay_margin(kp[i], kv[i], ki[i], cfg.dt,
+                                                     cfg.filter_coefficient, cfg.delay_ticks,
+                                                     latency[i] / cfg.dt, tc[i]))
+    assert 0.2 < py.mean() < 0.8
+    clear = margin > 1e-10 * 2 / rate  # |z|^2 - 1 against the bound, relative to 2 dt
+    assert clear.mean() > 0.99
+    assert np.array_equal(c[clear], py[clear]), np.flatnonzero(c[clear] != py[clear])[:10]
+
+
+def test_latency_that_destabilises_the_gains_is_refused_by_check_and_export(build, tmp_path):
+    """Issue 19: the same gain set, stable without latency and unstable with 0.9 of a tick of
+    it, is refused by fivebar-rt check (C) and the writer of fivebar export (Python) with the
+    same code; without the latency both accept it."""
+    from fivebar_jax.model.drive import DriveParams
+
+    _, rt = build
+    params = gfm.read_gain_file(VALID).params
+    gains = ctl.Gains(kp=jnp.array([100.0, 100.0]), kv=jnp.array([1000.0, 500.0]),
+                      ki=jnp.array([10.0, 10.0]))
+    for latency, code in ((0.0, "FB_OK"), (0.9e-3, "FB_ERR_SAMPLED_DATA_UNSTABLE")):
+        p = params.replace(drive=DriveParams(latency=np.asarray(latency)))
+        sections = gfm.gain_file_sections(gfm.GainFile(
+            params=p, gains=gains, config=ctl.ControllerConfig(), limits=gfm.Limits(),
+            provenance={}))
+        path = tmp_path / f"latency_{latency}.toml"
+        path.write_text(gfm.render_sections(gfm.SCHEMA, sections))  # not validated
+        assert _c_check(rt, path) == code
+        if code == "FB_OK":
+            gfm.make_gain_file(p, gains)
+        else:
+            with pytest.raises(gfm.GainFileError) as info:
+                gfm.make_gain_file(p, gains)
+            assert info.value.code == code
 
 
 def test_runtime_checks_the_robot_and_refuses_fifos(build, tmp_path):
@@ -662,23 +734,146 @@ def test_frozen_encoder_faults_before_the_robot_runs_away(build, tmp_path):
     assert np.all(_tau(log)[-1] == 0)
 
 
-def test_reference_jump_latches_tracking_error_and_holds(build, tmp_path):
+def test_reference_jump_latches_the_reference_fault_and_holds(build, tmp_path):
     """A 0.3 rad jump of the reference mid-run (after the pre-run check) saturated 654 ticks
-    before; now tracking_error latches at the jump and the controlled stop decelerates and holds
-    (hold_time 1 s), then zero torque."""
+    before; now the reference monitor latches `reference` at the jump, and since the path can
+    no longer be trusted the controlled stop decelerates each joint from its measured velocity,
+    holds (hold_time 1 s), then zero torque."""
     res, log, truth = _inject(build, tmp_path, "--reference-jump-at", "1500:0.3")
-    assert res["fault"] == "tracking_error" and res["fault_tick"] == 1500
+    assert res["fault"] == "reference" and res["fault_tick"] == 1500
     assert res["stop_mode"] == "hold" and res["stop_tick"] == 1500
-    assert res["stopped_tick"] == 1500 + 1000
-    tau = _tau(log)
-    assert np.abs(tau[1501:2500]).max() > 0  # holding against gravity, not unpowered
-    assert np.all(tau[-1] == 0)
+    assert res["stop_kind"] == "joints"
+    lim = gfm.read_gain_file(VALID).limits
     w = np.column_stack([truth["omega2"], truth["omega5"]])
+    rest = np.max(np.abs(w[1500]) / np.asarray(lim.stop_deceleration))  # [s], about
+    assert 1000 <= res["stopped_tick"] - 1500 <= 1000 + rest * 1000 + 5
+    tau = _tau(log)
+    end = res["stopped_tick"]
+    assert np.abs(tau[1501:end]).max() > 0  # holding against gravity, not unpowered
+    assert np.all(tau[-1] == 0)
     th = np.column_stack([truth["theta2"], truth["theta5"]])
-    assert np.abs(w[2400:2500]).max() < 2 * np.pi / 132000 / 1e-3  # under a count a tick
-    assert np.abs(th[2499] - th[2000]).max() < 1e-3  # and held there
-    sat = np.abs(tau[1500:2500]) >= 1.7 * (1 - 1e-9)
+    assert np.abs(w[end - 100:end]).max() < 2 * np.pi / 132000 / 1e-3  # under a count a tick
+    assert np.abs(th[end - 1] - th[end - 500]).max() < 1e-3  # and held there
+    sat = np.abs(tau[1500:end]) >= 1.7 * (1 - 1e-9)
     assert sat.sum() < 100
+
+
+def _path_deviation(truth, params, circle):
+    """Distance [m] of the true end effector from the circle, per row."""
+    th = jnp.asarray(np.column_stack([truth["theta2"], truth["theta5"]]))
+    xy = np.asarray(jax.vmap(lambda t: kin.forward_kinematics(params, t))(th))
+    center, radius = np.asarray(circle[:2]), 0.5 * circle[2]
+    return np.abs(np.linalg.norm(xy - center, axis=1) - radius)
+
+
+def test_overrun_stops_along_the_path_to_rest_then_holds(build, tmp_path):
+    """Issue 19: a fault with trustworthy sensing (here the overrun watchdog) decelerates along
+    the reference's path (its time scaled from speed 1 to rest over 1.5 max |omega_ref| /
+    stop_deceleration), then holds (CTC at rest) for hold_time, then zero torque; the fault is
+    latched and named. On a 1.5 s circle (about 1.5 rad/s at the joints) the end effector stays
+    within 1 mm of the circle during the stop (the ten late ticks put the robot ten ticks ahead
+    of its reference, which the gains pull back slowly); the per-joint deceleration of before,
+    from the same state, cuts across the circle by far more."""
+    circle = (0.0775, 0.35, 0.1)
+    res, log, truth = _inject(build, tmp_path, "--circle-period", "1.5",
+                              "--miss-deadlines-at", "1500:10")
+    gf = gfm.read_gain_file(VALID)
+    assert res["returncode"] == 1 and res["fault"] == "overrun"
+    assert "fault at tick %d: overrun (controlled stop along the path" % res["fault_tick"] in \
+        res["stderr"]
+    assert res["stop_kind"] == "path" and res["stop_tick"] == res["fault_tick"]
+    k0, end = res["stop_tick"], res["stopped_tick"]
+    rest = _check_stop_reference(log, gf, circle, k0, end, hold=True)
+    dev = _path_deviation(truth, gf.params, circle)
+    assert dev[k0:end].max() < 1e-3, dev[k0:end].max()
+    w = np.column_stack([truth["omega2"], truth["omega5"]])
+    assert np.abs(w[rest + 200:end]).max() < 2 * np.pi / 132000 / 1e-3  # at rest: under a count
+    tau = _tau(log)
+    assert np.abs(tau[rest:end]).max() > 0 and np.all(tau[end:] == 0)  # held, then zero
+    assert (np.abs(tau[k0:end]) >= 1.7 * (1 - 1e-9)).sum() == 0  # within the torque limit
+    per_joint = _joint_stop_deviation(truth, gf, k0, circle)
+    assert per_joint > 5 * dev[k0:end].max(), (per_joint, dev[k0:end].max())
+
+
+def test_tracking_error_stops_along_the_path(build, tmp_path):
+    """A payload the model lacks and a tight tracking_error_limit (3 mrad): tracking_error
+    latches, the stop follows the circle's path (slowed to rest), holds, then zero torque."""
+    d, _ = build
+    circle = (0.0775, 0.35, 0.1)
+    gf = gfm.read_gain_file(VALID)
+    path = tmp_path / "tight.toml"
+    gfm.write_gain_file(path, dataclasses.replace(
+        gf, limits=dataclasses.replace(gf.limits, tracking_error_limit=(3e-3, 3e-3))))
+    res = runner.run_simulated(path, 4.0, d, out_dir=tmp_path, fast=True,
+                               extra_args=["--circle-period", "1.5", "--payload", "0.1"])
+    log = runner.read_csv(res["log"])
+    assert res["fault"] == "tracking_error" and res["stop_kind"] == "path"
+    assert "fault at tick %d: tracking_error" % res["fault_tick"] in res["stderr"]
+    _check_stop_reference(log, gf, circle, res["stop_tick"], res["stopped_tick"], hold=True)
+    assert np.all(_tau(log)[res["stopped_tick"]:] == 0)
+
+
+def _check_stop_reference(log, gf, circle, k0, end, hold):
+    """The stop's reference (logged): on the circle, slowed from the reference's speed to rest
+    over 1.5 max |omega_ref| / stop_deceleration, never faster than stop_deceleration along the
+    path, then at rest (for hold_time when holding). Returns the tick it is at rest from."""
+    ref_w = np.column_stack([log["omega2_ref"], log["omega5_ref"]])
+    ref_a = np.column_stack([log["alpha2_ref"], log["alpha5_ref"]])
+    duration = 1.5 * np.max(np.abs(ref_w[k0]) / np.asarray(gf.limits.stop_deceleration))
+    assert duration > 0.01  # a deceleration, not a step to rest
+    rest = k0 + int(np.ceil(duration * 1000))
+    assert abs(end - (rest + (1000 * gf.limits.hold_time if hold else 0))) <= 2
+    ref = {"theta2": log["theta2_ref"], "theta5": log["theta5_ref"]}
+    assert _path_deviation(ref, gf.params, circle)[k0:end].max() < 1e-9
+    speed = np.linalg.norm(ref_w, axis=1)
+    assert np.all(np.diff(speed[k0 + 1:rest + 1]) <= 1e-9)  # slowing down all the way
+    if hold:
+        assert np.all(ref_w[rest + 1:end] == 0.0) and np.all(ref_a[rest + 1:end] == 0.0)
+    return rest
+
+
+def _joint_stop_deviation(truth, gf, k0, circle):
+    """Largest distance from the circle of the per-joint stop's reference (each joint at
+    stop_deceleration from the true state at k0): what the stop followed before."""
+    th0 = np.array([truth["theta2"][k0], truth["theta5"][k0]])
+    w0 = np.array([truth["omega2"][k0], truth["omega5"][k0]])
+    dec = np.asarray(gf.limits.stop_deceleration)
+    t = np.linspace(0.0, np.max(np.abs(w0) / dec), 200)[:, None]
+    tr_ = np.minimum(t, np.abs(w0) / dec)
+    th = th0 + w0 * tr_ - 0.5 * np.sign(w0) * dec * tr_**2
+    return _path_deviation({"theta2": th[:, 0], "theta5": th[:, 1]}, gf.params, circle).max()
+
+
+def test_stop_mode_zero_decelerates_along_the_path_then_zeroes(build, tmp_path):
+    """limits.stop_mode = 0: the same deceleration along the path, then zero torque at rest
+    (no hold)."""
+    d, _ = build
+    gf = gfm.read_gain_file(VALID)
+    path = tmp_path / "zero_mode.toml"
+    gfm.write_gain_file(path, dataclasses.replace(
+        gf, limits=dataclasses.replace(gf.limits, stop_mode=0)))
+    res = runner.run_simulated(path, 4.0, d, out_dir=tmp_path, fast=True,
+                               extra_args=["--circle-period", "1.5", "--miss-deadlines-at",
+                                           "1500:10"])
+    log, truth = runner.read_csv(res["log"]), runner.read_csv(res["truth"])
+    assert res["fault"] == "overrun" and res["stop_mode"] == "zero"
+    assert res["stop_kind"] == "path"
+    k0, end = res["stop_tick"], res["stopped_tick"]
+    _check_stop_reference(log, gf, (0.0775, 0.35, 0.1), k0, end, hold=False)
+    w = np.column_stack([truth["omega2"], truth["omega5"]])
+    assert np.abs(w[end - 1]).max() < 0.05 * np.abs(w[k0]).max()  # at rest (nearly) when zeroed
+    assert np.abs(_tau(log)[k0:end - 1]).max() > 0 and np.all(_tau(log)[end:] == 0)
+
+
+def test_untrustworthy_sensing_zeroes_the_torque_at_once(build, tmp_path):
+    """A lost encoder or a failed torque write (the readings or the output cannot be trusted):
+    zero torque from the fault's tick, no stop along the path."""
+    for args, fault in ((["--lose-encoder-at", "1500"], "encoder_lost"),
+                        (["--fail-torque-write-at", "1500"], "torque_write")):
+        res, log, _ = _inject(build, tmp_path, "--circle-period", "1.5", *args)
+        assert res["fault"] == fault and res["fault_tick"] == 1500
+        assert res["stop_kind"] == "none" and res["stopped_tick"] == 1500
+        assert np.all(_tau(log)[1500:] == 0)
 
 
 def test_heavy_payload_latches_saturation_time(build, tmp_path):
@@ -763,10 +958,14 @@ def test_sigint_exits_130_after_the_controlled_stop(build, tmp_path):
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "interrupted" in err
     stats = json.loads((tmp_path / "run.json").read_text())
-    assert stats["interrupted"] and stats["stopped_tick"] - stats["stop_tick"] == 1000
+    assert stats["interrupted"] and stats["stop_kind"] == "path"
     data = runner.read_csv(log)
     tau = np.column_stack([data["tau2"], data["tau5"]])
     w_ref = np.column_stack([data["omega2_ref"], data["omega5_ref"]])
+    # along the circle to rest (1.5 max |omega_ref| / stop_deceleration), then the 1 s hold
+    decel = 1.5 * np.max(np.abs(w_ref[stats["stop_tick"]])
+                         / np.asarray(gfm.read_gain_file(VALID).limits.stop_deceleration))
+    assert abs(stats["stopped_tick"] - stats["stop_tick"] - 1000 - 1000 * decel) <= 2
     assert np.all(tau[-1] == 0) and np.abs(tau[-2]).max() > 0  # held until the end
     assert np.all(w_ref[-100:] == 0)  # the stop's reference came to rest
 

@@ -2,6 +2,8 @@
 and through Pallas' interpreter here (no GPU), and its Triton lowering is built for CUDA
 without one."""
 
+import functools
+
 import jax
 import jax.extend as jex
 import jax.numpy as jnp
@@ -11,13 +13,15 @@ import pytest
 import fivebar_jax as fb
 from fivebar_jax.control import ctc as ctl
 from fivebar_jax.control import trajectories as tr
+from fivebar_jax.model import drive as drv
 from fivebar_jax.sim.fused import (
     TRITON_PRIMITIVES,
-    _extremum,
     fused_summary_rollout,
     round_half_even,
 )
+from fivebar_jax.sim.fused.tick import extremum
 from fivebar_jax.sim.plants.analytic import AnalyticPlant
+from fivebar_jax.sim.plants.drive import make_plant
 from fivebar_jax.sim.rollout import rollout
 
 VIRTUAL = fb.FiveBarParams.virtual_robot()
@@ -137,12 +141,12 @@ def test_extremum_codes_give_the_derivative_of_max_and_min():
     others = np.asarray([0, 1, 2, 3, 1, 2], float)  # codes of the other five extrema
     for k in (0, 3, 5):
         for op in (jnp.maximum, jnp.minimum):
-            out, code = _extremum(k, op, acc, v, None)
+            out, code = extremum(k, op, acc, v, None)
             np.testing.assert_array_equal(out, op(acc, v))
             packed = code + sum(4.0 ** i * others[(i + k) % 6] for i in range(6) if i != k)
 
             def blend(a, b, codes):
-                return _extremum(k, op, a, b, codes)[0]
+                return extremum(k, op, a, b, codes)[0]
 
             for argnum in (0, 1):
                 got = jax.vmap(jax.grad(blend, argnum))(acc, v, packed)
@@ -493,3 +497,217 @@ def test_gradient_with_respect_to_the_reference_is_refused():
 
     with pytest.raises(ValueError, match="reference trajectory"):
         jax.grad(loss)(ref[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Plants with a drive (latency, current loop, compliant backlashed transmission): the kernel
+# against ``rollout`` with ``make_plant``'s plant of the same params (``sim.plants.drive``,
+# itself checked against MuJoCo in test_drive.py).
+
+DRIVE_FIELDS = FIELDS + ("sse_encoder", "sum_dtau2", "max_dtau")
+
+
+def drive_plants(structure, n, rng):
+    """n plants around the virtual robot with per-robot drive values of ``structure``:
+    "lag" (rigid, latency and current loop), "motor" (compliant, encoder on the motor, all
+    effects), "link" (compliant, encoder on the link, no latency or current loop)."""
+    p = perturbed_plants(rng, n)
+    u = functools.partial(rng.uniform, size=(n, 2))
+    latency = jnp.asarray(rng.uniform(1e-4, 6e-4, n))
+    lag = jnp.asarray(u(1e-4, 3e-4))
+    if structure == "lag":
+        z = jnp.zeros((n, 2))
+        d = drv.DriveParams(latency=latency, current_time_constant=lag, stiffness=z, damping=z,
+                            backlash=z)
+    else:
+        link = structure == "link"
+        d = drv.DriveParams(
+            latency=jnp.zeros(n) if link else latency,
+            current_time_constant=jnp.zeros((n, 2)) if link else lag,
+            stiffness=jnp.asarray(u(2000.0, 6000.0)), damping=jnp.asarray(u(0.3, 1.0)),
+            backlash=jnp.asarray(u(0.0, 0.004)), transmission="compliant",
+            encoder="link" if link else "motor")
+    return p.replace(drive=d)
+
+
+def drive_rollout(plants, gains, ref, config, theta0, integrator, drive_substeps):
+    """jit(vmap(rollout)) of make_plant's plant of each robot."""
+    def one(plant, th0):
+        return rollout(make_plant(plant, integrator, 1, drive_substeps, latency=True), VIRTUAL,
+                       gains, ref, config, th0, record=False)[1]
+    return jax.jit(jax.vmap(one))(plants, theta0)
+
+
+@pytest.mark.parametrize("structure", ["lag", "motor", "link"])
+def test_drive_plants_match_rollout_float64(structure):
+    """Per-robot drive values (rows of the kernel), Euler with two drive substeps, quantised
+    encoder: every summary field of the kernel equals rollout's, the encoder-side error and
+    the chatter included; the ideal drive keeps the rigid kernel (no drive rows)."""
+    rng = np.random.default_rng(11)
+    n = 3
+    plants = drive_plants(structure, n, rng)
+    ref = reference(0.1)
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 1e-3)
+    gains = ctl.Gains(kp=jnp.array([3e3, 2e3]), kv=jnp.array([110.0, 90.0]),
+                      ki=jnp.array([3e4, 2e4]))
+    cfg = ctl.ControllerConfig()
+    effects = structure != "link"  # traced params: say which effects the plants have
+    got = jax.jit(lambda pl, th0: fused_summary_rollout(
+        pl, VIRTUAL, gains, ref, cfg, th0, integrator="euler", drive_substeps=2,
+        latency=effects, current_loop=effects))(plants, theta0)
+    want = drive_rollout(plants, gains, ref, cfg, theta0, "euler", 2)
+    for name in DRIVE_FIELDS:
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert g.shape == w.shape, name
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-300, err_msg=name)
+    assert np.all(np.asarray(want.sum_dtau2) > 0)
+    if structure == "motor":  # the encoder reads the rotor: its error is not the link's
+        assert not np.allclose(np.asarray(want.sse_encoder), np.asarray(want.sse), rtol=1e-3)
+    ideal = fused_summary_rollout(VIRTUAL, VIRTUAL, gains, ref, cfg)
+    assert ideal.sum_dtau2 is None and ideal.sse_encoder is None
+    if structure == "lag":  # traced drive values without the flags count as absent
+        rigid = jax.jit(lambda pl: fused_summary_rollout(pl, VIRTUAL, gains, ref, cfg))(plants)
+        assert rigid.sum_dtau2 is None
+
+
+@pytest.mark.slow
+def test_drive_plant_through_the_pallas_interpreter():
+    """The drive kernel's body through Pallas' interpreter (the GPU program's semantics), RK4,
+    one robot, against rollout."""
+    rng = np.random.default_rng(12)
+    plant = jax.tree_util.tree_map(lambda x: x[0], drive_plants("motor", 1, rng))
+    ref = reference(0.03)
+    gains = ctl.Gains(kp=jnp.array([3e3, 2e3]), kv=jnp.array([110.0, 90.0]),
+                      ki=jnp.array([3e4, 2e4]))
+    cfg = ctl.ControllerConfig()
+    got = fused_summary_rollout(plant, VIRTUAL, gains, ref, cfg, integrator="rk4",
+                                drive_substeps=1, implementation="pallas-interpret", block=1)
+    want = rollout(make_plant(plant, "rk4", 1, 1), VIRTUAL, gains, ref, cfg, record=False)[1]
+    for name in DRIVE_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(got, name)),
+                                   np.asarray(getattr(want, name)), rtol=1e-9, err_msg=name)
+
+
+@pytest.mark.slow
+def test_drive_gradient_matches_rollout_gradient():
+    """d (sse + sse at the encoder + 1e-2 chatter) / d (gains, stiffness, latency) through the
+    kernel's reverse pass equals jax.grad through rollout (compliant, motor encoder, all
+    effects; smooth dead band as the tuner differentiates it)."""
+    rng = np.random.default_rng(13)
+    n = 2
+    plants = drive_plants("motor", n, rng)
+    ref = reference(0.05)
+    cfg = ctl.ControllerConfig()
+    theta0 = ref[0][0] + jnp.zeros((n, 2))
+
+    def loss(s):
+        return jnp.sum(s.sse) + jnp.sum(s.sse_encoder) + 1e-2 * jnp.sum(s.sum_dtau2)
+
+    def loss_fused(g, stiffness, latency):
+        pl = plants.replace(drive=plants.drive.replace(stiffness=stiffness, latency=latency))
+        return loss(fused_summary_rollout(pl, VIRTUAL, g, ref, cfg, theta0, integrator="euler",
+                                          drive_substeps=2, backlash_smoothing=1e-4,
+                                          latency=True, current_loop=True))
+
+    def loss_rollout(g, stiffness, latency):
+        pl = plants.replace(drive=plants.drive.replace(stiffness=stiffness, latency=latency))
+
+        def one(p, th0):
+            return rollout(make_plant(p, "euler", 1, 2, backlash_smoothing=1e-4, latency=True),
+                           VIRTUAL, g, ref, cfg, th0, record=False)[1]
+        return loss(jax.vmap(one)(pl, theta0))
+
+    g0 = ctl.Gains(kp=jnp.array([3e3, 2e3]), kv=jnp.array([110.0, 90.0]),
+                   ki=jnp.array([3e4, 2e4]))
+    args = (g0, plants.drive.stiffness, plants.drive.latency)
+    got = jax.jit(jax.grad(loss_fused, argnums=(0, 1, 2)))(*args)
+    want = jax.jit(jax.grad(loss_rollout, argnums=(0, 1, 2)))(*args)
+    assert_gain_gradients_equal(got[0], want[0], rtol=1e-8)
+    for k in (1, 2):
+        assert np.all(np.abs(np.asarray(want[k])) > 0)
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-8)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dtype", [jnp.float32])
+def test_drive_kernels_lower_to_triton_for_cuda(dtype):
+    """The drive kernel (compliant, encoder on the motor, latency, current loop and encoder
+    offset per robot) and its reverse pass use only primitives with Triton lowering rules and
+    lower for CUDA."""
+    ref = reference(0.02, dtype)
+    plants = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype),
+                                    drive_plants("motor", 300, np.random.default_rng(14)))
+    offset = jnp.full((300, 2), 1e-3, dtype)
+    p = VIRTUAL.astype(dtype)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ctl.Gains.paper_hardware())
+    theta0 = ref[0][0] + jnp.zeros((300, 2), dtype)
+
+    def forward(theta0, plant):
+        return fused_summary_rollout(plant, p, gains, ref, None, theta0, integrator="euler",
+                                     drive_substeps=2, implementation="pallas", latency=True,
+                                     current_loop=True, encoder_offset=offset)
+
+    def loss(g, plant):
+        s = fused_summary_rollout(plant, p, g, ref, None, theta0, integrator="euler",
+                                  drive_substeps=2, implementation="pallas", latency=True,
+                                  current_loop=True, encoder_offset=offset)
+        return jnp.sum(s.sse_encoder) + jnp.sum(s.sum_dtau2) + jnp.sum(s.max_dtau)
+
+    assert _assert_lowers_to_triton(forward, (theta0, plants)) == 1
+    assert _assert_lowers_to_triton(jax.grad(loss, argnums=(0, 1)), (gains, plants)) == 2
+
+
+@pytest.mark.parametrize("structure", ["rigid", "motor"])
+def test_encoder_offset_matches_rollout_float64(structure):
+    """Per-robot encoder offsets (a homing error added to the reading before its rounding):
+    every summary field (and, on the rigid plant, the gradient with respect to the gains)
+    equals ``rollout``'s through ``montecarlo.UncertainPlant`` with the same offsets, on the
+    rigid plant and on the compliant one whose encoder reads the rotor (the encoder-side error
+    includes the offset)."""
+    from fivebar_jax.studies.montecarlo import UncertainPlant
+
+    rng = np.random.default_rng(13)
+    n = 3
+    plants = (perturbed_plants(rng, n) if structure == "rigid"
+              else drive_plants("motor", n, rng))
+    offset = jnp.asarray(rng.uniform(-2e-3, 2e-3, (n, 2)))
+    ref = reference(0.1)
+    theta0 = ref[0][0] + jnp.asarray(rng.normal(size=(n, 2)) * 1e-3)
+    gains = ctl.Gains(kp=jnp.array([3e3, 2e3]), kv=jnp.array([110.0, 90.0]),
+                      ki=jnp.array([3e4, 2e4]))
+    cfg = ctl.ControllerConfig()
+    drive = structure != "rigid"
+
+    def loss(s):
+        return jnp.sum(s.sse) + 1e-3 * jnp.sum(s.sum_tau2)
+
+    def fused_summary(g):
+        return fused_summary_rollout(plants, VIRTUAL, g, ref, cfg, theta0, integrator="euler",
+                                     drive_substeps=2, latency=drive, current_loop=drive,
+                                     encoder_offset=offset)
+
+    def rollout_summary(g):
+        def one(plant, th0, off):
+            inner = (make_plant(plant, "euler", 1, 2, latency=True) if drive
+                     else AnalyticPlant(plant, "euler", 1))
+            return rollout(UncertainPlant(inner, False, offset=off), VIRTUAL, g, ref, cfg,
+                           th0, record=False)[1]
+        leaves, treedef = jax.tree_util.tree_flatten(plants)  # every leaf with the batch axis
+        batched = jax.tree_util.tree_unflatten(treedef, [
+            x if np.ndim(x) > np.ndim(r) else jnp.broadcast_to(x, (n,) + np.shape(x))
+            for x, r in zip(leaves, jax.tree_util.tree_leaves(VIRTUAL))])
+        return jax.vmap(one)(batched, theta0, offset)
+
+    got, want = jax.jit(fused_summary)(gains), jax.jit(rollout_summary)(gains)
+    for name in (DRIVE_FIELDS if drive else FIELDS):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)),
+                                   np.asarray(getattr(want, name)), rtol=1e-9, atol=1e-300,
+                                   err_msg=name)
+    plain = fused_summary_rollout(plants, VIRTUAL, gains, ref, cfg, theta0, integrator="euler",
+                                  drive_substeps=2, latency=drive, current_loop=drive)
+    assert not np.allclose(np.asarray(plain.sse), np.asarray(got.sse), rtol=1e-3)
+    if drive:  # the reverse pass of the offset reading is the same code with a drive
+        return
+    assert_gain_gradients_equal(jax.jit(jax.grad(lambda g: loss(fused_summary(g))))(gains),
+                                jax.jit(jax.grad(lambda g: loss(rollout_summary(g))))(gains),
+                                rtol=1e-8)

@@ -111,3 +111,48 @@ def test_nonlinear_friction_fit():
     np.testing.assert_allclose(fa.stribeck_static, [0.02, 0.015], rtol=1e-3)
     np.testing.assert_allclose(fa.coulomb, truth.actuators.coulomb, rtol=1e-3)
     assert a.stribeck_static.sum() == 0  # the prior had none
+
+
+def test_bounded_memory_paths_leave_the_fit_unchanged(tmp_path, monkeypatch):
+    """The regressor computed a block at a time (``regressor.regressor_rows``) and samples that
+    are copies of the decimated rows (the torque aligned at the decimated times only) equal
+    the full-rate signals decimated, and give the same problem (to 1e-12) and the same WLS and
+    LMI estimates (to 1e-9 relative) as the regressor of the whole batch on one normal log."""
+    truth, prior = gen.hidden_robot(), gen.cad_prior()
+    rng = np.random.default_rng(5)
+    t = tr.ticks(4.0, 1000.0)
+    traj, _ = gen.random_excitation(prior, t, rng)
+    tau = np.asarray(inverse_dynamics(truth, traj.theta, traj.omega, traj.alpha))
+    tau = tau + rng.normal(0.0, 0.005, tau.shape)
+    th = np.asarray(traj.theta)
+    path = tmp_path / "normal.csv"
+    write_log(path, {"t": np.asarray(t), "theta2": th[:, 0], "theta5": th[:, 1],
+                     "tau2": tau[:, 0], "tau5": tau[:, 1]})
+    log = logio.read_log(path, prior)
+    samples = pre.preprocess(log)
+    full_theta = pre.differentiate(log.theta, log.rate_hz, samples.cutoff_hz)[0]
+    for name in ("t", "theta", "omega", "alpha", "tau", "keep"):
+        assert getattr(samples, name).base is None, f"{name} is a view of a full-rate array"
+    np.testing.assert_array_equal(samples.theta, full_theta[::samples.decimation])
+    full_tau = pre.aligned_torque(log.t, pre.smooth(log.tau, log.rate_hz, samples.cutoff_hz),
+                                  pre.torque_shift(log.rate_hz, "zoh"), log.t)
+    np.testing.assert_array_equal(samples.tau, full_tau[::samples.decimation])
+
+    base = reg.base_parameters(prior)
+    prior_pi = np.asarray(reg.vector_from_params(prior))
+    n = len(samples.t)
+    assert n < reg.REGRESSOR_BLOCK  # the default path: one regressor call of the whole batch
+    whole = est.equations([samples], prior)
+    whole_problem = est.build_problem([samples], prior)
+    monkeypatch.setattr(reg, "REGRESSOR_BLOCK", 37)  # several blocks, the last one padded
+    assert n % 37 != 0 and n > 3 * 37
+    blocked = est.equations([samples], prior)
+    np.testing.assert_allclose(blocked.Y, whole.Y, rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(blocked.y, whole.y)
+    results = []
+    for problem in (whole_problem, est.build_problem([samples], prior)):
+        wls = est.weighted_ls(problem, base)
+        pi, _ = est.physically_consistent(problem, base, prior_pi, prior, wls.weights)
+        results.append((wls.pi_base, pi))
+    np.testing.assert_allclose(results[1][0], results[0][0], rtol=1e-9)
+    np.testing.assert_allclose(results[1][1], results[0][1], rtol=1e-9, atol=1e-12)

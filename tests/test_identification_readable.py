@@ -245,10 +245,14 @@ def test_jackknife_equals_direct_refits(mujoco_logs):
     problem = est.build_problem(samples, prior)
     wls = est.weighted_ls(problem, base)
     fits, se, labels = std.jackknife(problem, base, wls.weights)
-    a = base.columns(problem.Y) * wls.weights[:, None]
-    b = problem.y * wls.weights
+    rows = est.equations(samples, prior)  # the rows themselves, refitted directly
+    w = wls.weights[rows.joint]
+    a = base.columns(rows.Y) * w[:, None]
+    b = rows.y * w
+    assert len(np.unique(rows.run)) >= 3  # one group per log
+    np.testing.assert_array_equal(labels, np.unique(rows.run))
     for fit, g in zip(fits, labels):
-        keep = problem.run != g
+        keep = rows.run != g
         direct = np.linalg.lstsq(a[keep], b[keep], rcond=None)[0]
         np.testing.assert_allclose(fit, direct, rtol=1e-7, atol=1e-10)
     assert np.all(se > 0)

@@ -1,12 +1,14 @@
 """Regressor (autodiff, linear in pi), parameter maps and base parameters, and exact recovery
 of the base parameters from noise-free logs."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fivebar_jax import inverse_dynamics, load_params
+from fivebar_jax import inverse_dynamics, load_params, traced
 from fivebar_jax.control import trajectories as tr
 from fivebar_jax.io.log_csv import write_log
 from fivebar_jax.identification import generate as gen
@@ -39,6 +41,42 @@ def test_regressor_reproduces_inverse_dynamics(motion):
     y = reg.regressor(truth, *motion)
     tau = jnp.einsum("nij,j->ni", y, reg.vector_from_params(truth))
     np.testing.assert_allclose(tau, inverse_dynamics(truth, *motion), rtol=1e-11, atol=1e-13)
+
+
+def test_regressor_program_read_back_for_another_template(tmp_path, motion):
+    """The regressor's traced program is kept on disk (``traced.persistent_jit``) and a new
+    process reads it instead of tracing; the template is an argument, not baked into it:
+    the program read back gives jax.jit's Y, bitwise, for another robot."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        few = tuple(m[:7] for m in motion)
+        traced.persistent_jit(reg._regressor, ())(gen.cad_prior(), *few)
+        assert len(os.listdir(tmp_path / traced.FOLDER)) == 1
+
+        def untraceable(*args):
+            raise AssertionError("traced although the program was on disk")
+
+        untraceable.__qualname__ = reg._regressor.__qualname__
+        truth = gen.hidden_robot()
+        got = traced.persistent_jit(untraceable, ())(truth, *few)
+        np.testing.assert_array_equal(np.asarray(got),
+                                      np.asarray(jax.jit(reg._regressor)(truth, *few)))
+        assert len(os.listdir(tmp_path / traced.FOLDER)) == 1
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_regressor_rows_padding_leaves_the_rows_unchanged(motion):
+    """Short batches are padded (to a power of two, or to pad_to) and long ones cut into
+    padded blocks: each sample's rows are those of the unpadded regressor, bitwise."""
+    tmpl = gen.cad_prior()
+    few = tuple(np.asarray(m[:37]) for m in motion)  # padded to 64
+    want = np.asarray(jax.jit(reg._regressor)(tmpl, *few))
+    for kw in ({}, {"pad_to": 50}, {"block": 16}):
+        got = reg.regressor_rows(tmpl, *few, **kw)
+        assert got.shape == (37, 2, reg.N_PARAMS)
+        np.testing.assert_array_equal(got, want)
 
 
 def test_dynamics_linear_in_pi(motion):

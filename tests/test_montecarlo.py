@@ -1,6 +1,7 @@
 """Batched Monte Carlo: sampling, the uncertain sensor/actuation path, failure detection, and
 sharding (the same seed gives the same statistics on 1 and on the 4 forced host devices)."""
 
+import dataclasses
 import json
 
 import jax
@@ -149,6 +150,31 @@ def test_fused_path_equals_the_rollout_path(robot, reference):
             assert np.ptp(fused["rms_error"]) > 0  # six different plants
     noisy = setup.replace(uncertainty=mc.Uncertainty(sensor_noise_counts=1.0))
     assert not mc.fused_applies(noisy)
+
+
+def test_fused_path_runs_drive_studies(robot, reference):
+    """A study over the conservative drive ranges (latency, current loop, a compliant
+    backlashed gear with the encoder on the motor, an encoder offset) runs through the fused
+    kernel too: the same plants and metrics as ``rollout_metrics`` with ``setup_plant``'s
+    plants, the encoder-side error and the chatter included."""
+    unc = dataclasses.replace(mc.Uncertainty(payload_mass=(0.0, 0.05)).conservative_drive(1e-3),
+                              encoder_offset=5e-4)
+    setup = mc.MonteCarloSetup(nominal=robot, model=robot, gains=TUNED,
+                               reference=tuple(reference), config=ctl.ControllerConfig(),
+                               uncertainty=unc, integrator="euler", drive_substeps=2)
+    assert mc.has_drive(setup) and mc.fused_applies(setup)
+    fused = mc.map_rollouts(setup, 4, seed=5, chunk_size=4, devices=jax.devices()[:1])
+    general = mc.map_rollouts(setup, 4, seed=5, chunk_size=4, devices=jax.devices()[:1],
+                              fn=mc.rollout_metrics)
+    assert fused.keys() == general.keys() and "rms_dtau" in fused
+    for name, want in general.items():
+        got = fused[name]
+        if want.dtype == bool:
+            np.testing.assert_array_equal(got, want, err_msg=name)
+        else:
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-15, err_msg=name)
+    assert np.ptp(fused["rms_dtau"]) > 0 and not np.allclose(fused["rms_error_encoder"],
+                                                             fused["rms_error"])
 
 
 def test_failures_are_detected_and_classified(robot, reference):

@@ -70,7 +70,8 @@ def _write(tmp_path, d):
     (lambda d: d.pop("gravity"), r"missing key\(s\) \['gravity'\]"),
     (lambda d: d.update(schema="other/9"), r"schema must be"),
     (lambda d: d.update(lengths=[5.0, 0.15, 0.3, 0.3, 0.15]), r"loop can never close"),
-    (lambda d: d.update(mass="heavy"), r"params\.mass: not a number"),
+    (lambda d: d.update(mass="heavy"), r"params\.mass: expected a number or a list of numbers, "
+                                     r"got \"heavy\""),
 ])
 def test_bad_params_are_refused_with_the_reason(tmp_path, mutate, message):
     d = params_to_dict(fb.FiveBarParams.paper())

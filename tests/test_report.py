@@ -40,8 +40,8 @@ def run_dir(tmp_path_factory):
     (d / "runtime").mkdir()
     (d / "runtime" / "run.csv").write_text("t,theta2,theta5\n")
     (d / "runtime" / "run.json").write_text(json.dumps(
-        {"fault": "overspeed", "fault_tick": 12, "tracking": {"rms_error_rad": [1e-4, 2e-4]},
-         "loop": {"overruns": 0}}))
+        {"fault": "overspeed", "fault_tick": 12,
+         "tracking": {"rms_error_encoder_reading_rad": [1e-4, 2e-4]}, "loop": {"overruns": 0}}))
     return d
 
 
@@ -98,3 +98,41 @@ def test_animation_refuses_other_formats(tmp_path):
         animation.animate_robot(tmp_path / "a.avi", p, np.arange(3) * 0.1,
                                 np.tile([[1.0, 2.3]], (3, 1)))
     assert not list(tmp_path.iterdir())
+
+
+def test_report_shows_the_monte_carlo_probability_of_meeting_the_spec(tmp_path):
+    """A Monte Carlo summary with a ``spec`` (written by ``requirements.evaluate``, what
+    ``fivebar montecarlo --spec`` writes) heads its section with P(spec) and its interval;
+    the numbers checked against a count of the samples and the Clopper-Pearson interval from
+    beta quantiles. A summary without ``spec`` gets no such line."""
+    from scipy import stats
+
+    from fivebar_jax.plots import report
+    from fivebar_jax.studies import requirements
+
+    rng = np.random.default_rng(1)
+    n = 200
+    samples = {"rms_error": rng.uniform(0.0, 3e-3, n), "max_error": rng.uniform(0.0, 6e-3, n),
+               "peak_torque": rng.uniform(0.0, 2.0, n), "failed": rng.uniform(size=n) < 0.05}
+    spec = requirements.parse_spec("rms=0.002,max=0.005")
+    result, _ = requirements.evaluate(samples, spec)
+    (tmp_path / "montecarlo").mkdir()
+    (tmp_path / "montecarlo" / "summary.json").write_text(json.dumps(
+        {"statistics": {"n": n}, "spec": result}))
+    (tmp_path / "simulate").mkdir()
+    (tmp_path / "simulate" / "summary.json").write_text(json.dumps({"rms_error": 1e-4}))
+
+    k = int(np.sum(~samples["failed"] & (samples["rms_error"] <= 2e-3)
+                   & (samples["max_error"] <= 5e-3)))
+    lo, hi = stats.beta.ppf(0.025, k, n - k + 1), stats.beta.ppf(0.975, k + 1, n - k)
+    run = report.collect_run(tmp_path)
+    sections = {s["file"].split("/")[0]: s for s in run["sections"]}
+    assert sections["simulate"]["headline"] is None
+    line = sections["montecarlo"]["headline"]
+    assert line == (f"P(meeting the spec: rms <= 0.002 rad, max <= 0.005 rad) = "
+                    f"{100 * k / n:.2f} % ({k} of {n} rollouts); 95 % interval "
+                    f"{100 * lo:.2f} to {100 * hi:.2f} % (clopper-pearson)")
+    text = report.render_html(run)
+    assert f'<p class="headline">{line.replace("<", "&lt;").replace(">", "&gt;")}</p>' in text
+    # a spec without the keys the sentence needs: no line, no crash
+    assert report.spec_headline({"spec": {"p": 0.5}}) is None

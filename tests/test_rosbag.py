@@ -3,8 +3,8 @@ written here with the same library (rosbags; no ROS install), MCAP and sqlite3 s
 
 - a bag of a simulated run (joint_states: theta5 in degrees, efforts as motor current in mA
   and torque in N m, receive times jittered) identifies to the same parameters as the CSV of
-  the same run: 1e-6 relative for the base parameters (and LS/WLS standard ones); the LMI's
-  standard parameters to the conic solver's tolerance (1e-4 asserted);
+  the same run: 1e-6 relative, each, for the base and standard parameters of LS, WLS and the
+  LMI and for the params written (the readable nearest-to-prior ones);
 - header stamps with jitter and a gap: two segments, values on the uniform grid within the
   interpolation and quantisation error of the analytic signal, a known 3 ms command-to-
   response delay recovered;
@@ -107,17 +107,17 @@ def test_bag_identifies_like_the_csv_of_the_same_run(tmp_path, run_logs, storage
                                    [r[m] for r in a["base_parameters"]], rtol=1e-6)
         np.testing.assert_allclose(list(b["standard_parameters"][m].values()),
                                    list(a["standard_parameters"][m].values()), rtol=1e-6)
-    # the LMI (a conic solver, to its own tolerance): base parameters to 1e-6 of their norm
-    # (an element near zero moves by 1e-10 absolute); its standard parameters -- one of the
-    # many decompositions of the same base parameters -- to 1e-4
-    x, y = (np.array([r["lmi"] for r in d["base_parameters"]]) for d in (a, b))
-    assert np.linalg.norm(y - x) / np.linalg.norm(x) < 1e-6
+    # the LMI and the readable parameters (conic solves, polished to their exact KKT points):
+    # base and standard parameters, the params written, to 1e-6 each too
+    np.testing.assert_allclose([r["lmi"] for r in b["base_parameters"]],
+                               [r["lmi"] for r in a["base_parameters"]], rtol=1e-6)
+    np.testing.assert_allclose(list(b["standard_parameters"]["lmi"].values()),
+                               list(a["standard_parameters"]["lmi"].values()), rtol=1e-6)
     pa, pb = (json.loads(p.read_text()) for p in (from_csv, from_bag))
     for x, y in [(pa[k], pb[k]) for k in ("mass", "inertia", "com_distance")] + [
             (pa["actuators"][k], pb["actuators"][k]) for k in ("armature", "viscous",
                                                               "coulomb")]:
-        # (values the solver leaves at its zero, ~1e-11, count against the array's scale)
-        np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-4 * np.max(np.abs(x)))
+        np.testing.assert_allclose(y, x, rtol=1e-6)
     # the converted logs are the CSV's columns, to rounding of the unit conversions
     conv = _read(tmp_path / "bag" / "params_logs" / "bag0.csv")
     orig = _read(run_logs[0])

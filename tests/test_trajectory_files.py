@@ -131,7 +131,7 @@ def test_speed_limit_names_the_tick(tmp_path):
             torque_limit=P.actuators.torque_limit * 100)), 1000.0, max_velocity=(1.0, 1.0))
 
 
-def test_task_space_file_tuned_exported_and_played_by_the_runtime(tmp_path):
+def test_task_space_file_tuned_exported_and_played_by_the_runtime(tmp_path, release_runtime):
     from fivebar_jax.export import runner
 
     # a recorded-looking task-space path at 100 Hz: a figure eight, from and to rest
@@ -160,8 +160,7 @@ def test_task_space_file_tuned_exported_and_played_by_the_runtime(tmp_path):
     np.testing.assert_allclose(ref["theta2_ref"], np.asarray(traj.theta)[:, 0], atol=1e-12)
     assert len(ref["t"]) == 3001
 
-    build = tmp_path / "rt"
-    runner.build_runtime(build)
+    build, _ = release_runtime
     res = runner.run_simulated(out, 3.001, build, out_dir=tmp_path / "run",
                                extra_args=["--reference", str(ref_path)], fast=True,
                                realtime=False)

@@ -94,7 +94,7 @@ add_test(NAME rt_safe_state_on_lost_encoder
 set_tests_properties(rt_safe_state_on_lost_encoder PROPERTIES WILL_FAIL TRUE)
 # each monitor latches its named fault on its injected fault (exit 1, the fault on stderr)
 foreach(case "block-at;1500;stuck_encoder" "freeze-encoder-at;1500;stuck_encoder"
-        "reference-jump-at;1500:0.3;tracking_error" "payload;2.0;saturation_time"
+        "reference-jump-at;1500:0.3;reference" "payload;2.0;saturation_time"
         "miss-deadlines-at;1500:5;overrun" "fail-torque-write-at;1500;torque_write")
   list(GET case 0 option)
   list(GET case 1 value)

@@ -5,7 +5,8 @@ The mapping YAML names the topic, field and unit of each log column (docs/format
 bags"); the signals are resampled onto one uniform grid (stamp jitter), split into one log per
 gap-free segment (OUT_seg1.csv, ...), and the command-to-response delay is estimated when the
 mapping has a ``delay`` section. Each log gets a JSON sidecar with the bag's hash and the
-conversion report.
+conversion report. The segments are written together or not at all (cli.main: they go to a
+temporary folder beside OUT, renamed into place when the last one is written).
 """
 
 from __future__ import annotations
@@ -22,10 +23,26 @@ def add_arguments(p):
                    "robot)")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main):
+    OUT and its sidecar, and the OUT_segN.csv of an earlier conversion (with --force they
+    go, so no stale segment stays next to the new ones)."""
+    import glob
+    import os
+
+    from fivebar_jax.io.log_csv import sidecar_path
+
+    root, ext = os.path.splitext(args.out)
+    segments = sorted(glob.glob(glob.escape(root) + "_seg*" + ext))
+    return [args.out, sidecar_path(args.out)] + [
+        p for s in segments for p in (s, sidecar_path(s))]
+
+
 def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.rosbag import convert_bag, is_bag
     from fivebar_jax.model.params import FiveBarParams
@@ -47,5 +64,5 @@ def run(args) -> int:
     if report["delay"] is not None:
         print(f"  command-to-response delay {report['delay']['delay_s'] * 1e3:.3g} ms "
               f"(correlation {report['delay']['correlation']:.3f})")
-    print(f"wrote {', '.join(paths)} (+ .json sidecars)")
+    print(f"wrote {', '.join(map(final_path, paths))} (+ .json sidecars)")
     return 0

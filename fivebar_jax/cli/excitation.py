@@ -32,12 +32,21 @@ def add_arguments(p):
                    help="seed of the initial guess (default %(default)s)")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    from fivebar_jax.io.log_csv import sidecar_path
+
+    root = os.path.splitext(args.out)[0]
+    return [args.out, sidecar_path(args.out), root + ".png", root + ".summary.json"]
+
+
 def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import load_params
     from fivebar_jax.plots.figure import plt, save_figure
     from fivebar_jax.progress import progress
@@ -78,5 +87,6 @@ def run(args) -> int:
     print(f"condition number of the base regressor {exc.cond_initial:.4g} -> "
           f"{exc.cond_final:.4g}; min singularity measure {exc.min_singularity:.3g}; "
           f"max |tau| {exc.max_torque_fraction * 100:.3g} % of the limit")
-    print(f"wrote {path} (+ .json sidecar, {root}.png, {root}.summary.json)")
+    root = final_path(root)
+    print(f"wrote {final_path(path)} (+ .json sidecar, {root}.png, {root}.summary.json)")
     return 0

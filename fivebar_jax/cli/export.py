@@ -56,6 +56,13 @@ def add_arguments(p):
                    help="the robot's name in the file's identity (fivebar-rt --robot checks it)")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    root = os.path.splitext(args.out)[0]
+    return [args.out, args.header, args.ros2_yaml, args.summary or root + "_summary.json",
+            root + "_reference.csv"]
+
+
 def _config(d: dict, args):
     """(the ControllerConfig to export, the rate the gains were tuned for)."""
     from fivebar_jax.io.gains_json import recorded_controller
@@ -82,6 +89,7 @@ def run(args) -> int:
         recorded_trajectory,
         tuned_params_spec,
     )
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import load_params_and_bytes, params_to_dict, resolve_params
     from fivebar_jax.io.summary_json import write_summary
 
@@ -139,16 +147,16 @@ def run(args) -> int:
     g = gf.gains.to_dict()
     margins = ", ".join("inf" if m == float("inf") else f"{m:.3g}"
                         for m in summary["stability_margin_kvkp_over_ki"])
-    print(f"fivebar export: wrote {', '.join(written)} (schema {gfm.SCHEMA}, sha256 "
-          f"{gf.sha256[:12]}...)")
+    print(f"fivebar export: wrote {', '.join(map(final_path, written))} (schema {gfm.SCHEMA}, "
+          f"sha256 {gf.sha256[:12]}...)")
     print(f"  {format_gains(g)}; stability margin kv kp / ki = {margins}")
     print(f"  params {spec}")
     print(f"  {config.rate_hz:g} Hz, quantise {config.quantize}, velocity cut-off "
           f"{config.velocity_cutoff_hz or 'none'}, delay {config.delay_ticks}; torque limit "
-          f"{summary['torque_limit']} N m; summary {summary_path}")
+          f"{summary['torque_limit']} N m; summary {final_path(summary_path)}")
     if reference_path:
         print(f"  reference {trajectory}" + ("" if args.trajectory else
                                              " (the gains' training trajectory)"))
-        print(f"  the runtime plays it with: fivebar-rt run --gains {args.out} "
-              f"--reference {reference_path}")
+        print(f"  the runtime plays it with: fivebar-rt run --gains {final_path(args.out)} "
+              f"--reference {final_path(reference_path)}")
     return 0

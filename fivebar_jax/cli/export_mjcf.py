@@ -23,6 +23,11 @@ def add_arguments(p):
                    help="loop constraint solimp (default 0.9999 0.9999 0.001 0.5 2)")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    return [args.out]
+
+
 def run(args) -> int:
     import jax
     import mujoco
@@ -30,6 +35,7 @@ def run(args) -> int:
     jax.config.update("jax_enable_x64", True)  # params at full precision in the file
 
     from fivebar_jax.io.atomic import write_text_atomic
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.sim.plants.mjcf import SimSettings, mjcf_xml
 
@@ -44,8 +50,9 @@ def run(args) -> int:
     except ValueError as exc:  # mujoco reports compile errors as ValueError
         raise ValueError(f"MuJoCo rejects the generated model: {exc}") from None
     write_text_atomic(args.out, xml)
-    print(f"wrote {args.out}: five-bar MJCF ({model.nq} joints, {model.nu} motors, "
+    out = final_path(args.out)
+    print(f"wrote {out}: five-bar MJCF ({model.nq} joints, {model.nu} motors, "
           f"timestep {settings.timestep} s, integrator {settings.integrator}, "
           f"loop solref {list(settings.constraint_solref)}); "
-          f"view it with: python -m mujoco.viewer --mjcf {args.out}")
+          f"view it with: python -m mujoco.viewer --mjcf {out}")
     return 0

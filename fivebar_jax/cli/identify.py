@@ -47,10 +47,21 @@ def _paths(out):
     return root + ".report.json", root + "_plots"
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    from fivebar_jax.io.rosbag import is_bag
+
+    report_path, plot_dir = _paths(args.out)
+    bags = any(is_bag(p) for p in args.logs + args.holdout)
+    return [args.out, report_path, plot_dir] + (
+        [os.path.splitext(args.out)[0] + "_logs"] if bags else [])
+
+
 def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import load_params, save_params
     from fivebar_jax.progress import progress
     from fivebar_jax.io.summary_json import write_summary
@@ -117,5 +128,5 @@ def run(args) -> int:
                                  else f"not identified ({drive['reason']})")
           + "; not identifiable from these logs: "
           + ", ".join(d["quantity"] for d in drive["not_identified"]))
-    print(f"wrote {args.out}, {report_path}, {plot_dir}/")
+    print(f"wrote {final_path(args.out)}, {final_path(report_path)}, {final_path(plot_dir)}/")
     return 0

@@ -3,7 +3,13 @@
 Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
 ``run(args) -> int``; this file only maps names to modules (imported lazily, so
 ``fivebar --help`` stays fast). Errors the user can fix (bad files, bad values, unreachable
-targets) end with a one-line ``fivebar <cmd>: error: ...`` and exit code 2. Compiled XLA
+targets) end with a one-line ``fivebar <cmd>: error: ...`` and exit code 2; Ctrl-C ends with
+``fivebar <cmd>: interrupted`` and exit code 130, SIGTERM with ``fivebar <cmd>: interrupted
+(SIGTERM)`` and exit code 143 (128 + the signal's number). A command that writes lists its
+outputs (``outputs(args)``): one that exists is refused unless ``--force``; the command runs
+on arguments whose output paths point into a temporary folder beside each output, renamed
+into place when it succeeds (``io.outputs``: all the new outputs, or the old ones as they
+were and no temporary folder). Compiled XLA
 programs are kept in JAX's persistent compilation cache (``compilation_cache_dir``; global
 option ``--no-cache`` to skip it), so a command's second run skips most of its compilation.
 """
@@ -13,7 +19,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 
 # name -> (module, one-line help). Keep in pipeline order.
 COMMANDS = {
@@ -44,13 +52,35 @@ def _user_errors():
     from fivebar_jax.model.kinematics import KinematicsError
     from fivebar_jax.model.params import ParamsError
 
-    return (UserError, ParamsError, KinematicsError, FileNotFoundError, ValueError)
+    return (UserError, ParamsError, KinematicsError, FileNotFoundError, ValueError, OSError)
+
+
+def _one_line(exc) -> str:
+    if isinstance(exc, OSError) and exc.strerror and not isinstance(exc, FileNotFoundError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return where + exc.strerror
+    if isinstance(exc, FileNotFoundError) and exc.filename:
+        return f"{exc.filename}: no such file"
+    text = str(exc)
+    return text.splitlines()[0] if text.strip() else type(exc).__name__
+
+
+FORCE_HELP = ("replace outputs that exist (default: refuse them); the old ones are deleted "
+              "only once every new one is written")
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """A usage error is one line too (``fivebar CMD: error: ...``, exit 2); --help still
+    shows the usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from fivebar_jax import __version__
 
-    parser = argparse.ArgumentParser(prog="fivebar", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="fivebar", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"fivebar {__version__}")
     parser.add_argument("--no-cache", action="store_true",
                         help="do not use the persistent compilation cache (default: "
@@ -60,7 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        mod = importlib.import_module(module)
+        mod.add_arguments(p)
+        if hasattr(mod, "outputs"):
+            p.add_argument("--force", action="store_true", help=FORCE_HELP)
     return parser
 
 
@@ -106,18 +139,87 @@ def use_compilation_cache(enabled: bool) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def _given_paths(args, outputs) -> list[str]:
+    """The existing paths among the command-line values, other than the outputs: what the
+    command reads."""
+    out = {os.path.abspath(str(p)) for p in outputs if p is not None}
+    found = []
+    for v in vars(args).values():
+        for x in v if isinstance(v, list) else [v]:
+            if isinstance(x, str) and os.path.lexists(x) and os.path.abspath(x) not in out:
+                found.append(x)
+    return found
+
+
+class Interrupted(KeyboardInterrupt):
+    """A signal that ends the command as Ctrl-C does (SIGTERM); ``signum`` says which."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _on_signal(signum, frame):
+    raise Interrupted(signum)
+
+
+def _interrupt_line(exc) -> tuple[str, int]:
+    """(what follows "fivebar CMD: ", exit code) of an interrupt."""
+    signum = getattr(exc, "signum", signal.SIGINT)
+    if signum == signal.SIGINT:
+        return "interrupted", 128 + signal.SIGINT
+    return f"interrupted ({signal.Signals(signum).name})", 128 + signum
+
+
+_depth = 0  # main() inside main() (the pipeline's stages): Ctrl-C goes up to the outer one
+
+
 def main(argv=None) -> int:
+    global _depth
     one_cpu_device_per_core()
     parser = build_parser()
     args = parser.parse_args(argv)
-    use_compilation_cache(not args.no_cache)
-    module = importlib.import_module(args._module)
+    _depth += 1
+    # SIGTERM (a service manager, `kill`, a cluster's scheduler) ends the command as Ctrl-C
+    # does: outputs rolled back, one line. Left alone where the caller chose to ignore it.
+    old_term = None
+    if (_depth == 1 and threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):
+        old_term = signal.signal(signal.SIGTERM, _on_signal)
     try:
-        return int(module.run(args) or 0)
+        use_compilation_cache(not args.no_cache)
+        from fivebar_jax.io.outputs import OutputTransaction
+
+        module = importlib.import_module(args._module)
+        paths = module.outputs(args) if hasattr(module, "outputs") else []
+        with OutputTransaction(paths, getattr(args, "force", False),
+                               _given_paths(args, paths)) as outputs:
+            code = int(module.run(outputs.redirect(args)) or 0)
+            if code != 0:
+                outputs.fail()
+        return code
     except _user_errors() as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"fivebar {args.command}: error: {msg}", file=sys.stderr)
+        print(f"fivebar {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        if _depth > 1:
+            raise
+        what, code = _interrupt_line(exc)
+        print(f"fivebar {args.command}: {what}", file=sys.stderr)
+        if argv is None:  # the command line, not a caller in Python
+            for s in (signal.SIGINT, signal.SIGTERM):  # a second one: no traceback instead
+                signal.signal(s, signal.SIG_IGN)
+            # XLA's compiler and runtime threads may still run what the interrupt cut short;
+            # the interpreter's shutdown can then crash (SIGSEGV) instead of exiting 130.
+            # The outputs are already rolled back: leave at once.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        return code
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        _depth -= 1
 
 
 if __name__ == "__main__":

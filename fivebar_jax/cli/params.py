@@ -18,14 +18,20 @@ def add_arguments(p):
                    help="link lengths [m]: base, link 2, 3, 4, 5")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    return [args.template]
+
+
 def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.params_template import write_template
 
     path = write_template(args.template, resolve_params(args.base, None), args.lengths)
-    print(f"fivebar params: wrote {path}; edit it for your robot (each field's unit is in "
-          "its metadata), then `fivebar identify LOG... --prior` it")
+    print(f"fivebar params: wrote {final_path(path)}; edit it for your robot (each field's unit "
+          "is in its metadata), then `fivebar identify LOG... --prior` it")
     return 0

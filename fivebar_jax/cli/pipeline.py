@@ -39,6 +39,11 @@ def add_arguments(p):
                         "run, not what they find")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    return [args.out]
+
+
 def _stage(k, n, title):
     print(f"\n[{k}/{n}] {title}", flush=True)
     return time.perf_counter()
@@ -66,6 +71,8 @@ def run(args) -> int:
     jax.config.update("jax_enable_x64", True)
     from fivebar_jax.export import build_runtime, run_simulated
     from fivebar_jax.identification.generate import generate_logs
+    from fivebar_jax.io.atomic import record_final_paths
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.summary_json import write_summary
 
     tune_quick, mc_quick = [], []
@@ -115,7 +122,10 @@ def run(args) -> int:
     build_runtime(os.path.join(out, "rt-build"))
     rt = run_simulated(gain_file, args.runtime_seconds, os.path.join(out, "rt-build"),
                        out_dir=d["runtime"])
-    print(rt.get("stdout", "").rstrip())
+    print(final_path(rt.get("stdout", "").rstrip()))
+    for path in (rt["stats"], rt["log"], rt["truth"]):  # they name the staged gain file
+        if path:
+            record_final_paths(path)
     timings["runtime"] = time.perf_counter() - t0
 
     summary = {
@@ -134,5 +144,5 @@ def run(args) -> int:
     _cli(["report", out])
     timings["report"] = time.perf_counter() - t0
     total = sum(timings.values())
-    print(f"\npipeline done in {total:.0f} s; summary in {out}/pipeline.json")
+    print(f"\npipeline done in {total:.0f} s; summary in {final_path(out)}/pipeline.json")
     return 0

@@ -17,9 +17,20 @@ def add_arguments(p):
                    help="animation format (mp4 needs ffmpeg; default %(default)s)")
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main);
+    fills in --out's default, so that the HTML is written where cli.main stages it."""
+    import os
+
+    html = args.out = args.out or os.path.join(args.run_dir, "report.html")
+    return [html] + ([] if args.animation == "none" else
+                     [os.path.splitext(html)[0] + "_animation." + args.animation])
+
+
 def run(args) -> int:
     import os
 
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.plots.report import write_report
 
     if not os.path.isdir(args.run_dir):
@@ -27,7 +38,7 @@ def run(args) -> int:
     res = write_report(args.run_dir, args.out,
                        None if args.animation == "none" else args.animation)
     print(f"fivebar report: {len(res['sections'])} summaries, {len(res['warnings'])} "
-          f"warning(s); wrote {res['html']}" + (f" and {res['animation']}"
+          f"warning(s); wrote {final_path(res['html'])}" + (f" and {final_path(res['animation'])}"
                                                  if res["animation"] else ""))
     for w in res["warnings"][:10]:
         print(f"  warning: {w}")

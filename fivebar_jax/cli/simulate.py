@@ -53,6 +53,11 @@ def add_arguments(p):
 
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    return [args.out]
+
+
 def resolve_gains(args):
     import dataclasses
 
@@ -98,6 +103,7 @@ def run(args) -> int:
     from fivebar_jax.plots import run_figures as plots
     from fivebar_jax.control.ctc import ControllerConfig
     from fivebar_jax.io.log_csv import write_log
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.model.params import FiveBarParams
     from fivebar_jax.io.params_json import params_to_dict, resolve_params
     from fivebar_jax.sim.plants.analytic import AnalyticPlant
@@ -157,5 +163,5 @@ def run(args) -> int:
     write_summary(os.path.join(args.out, "summary.json"), result)
     print(f"simulated {duration:g} s at {config.rate_hz:g} Hz ({args.trajectory}); "
           f"max joint error {np.abs(err).max():.4g} rad, max |tau| "
-          f"{float(jnp.max(summary.max_tau)):.3f} N m; wrote {args.out}/")
+          f"{float(jnp.max(summary.max_tau)):.3f} N m; wrote {final_path(args.out)}/")
     return 0

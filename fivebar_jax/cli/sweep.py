@@ -70,62 +70,6 @@ def _init_gains(spec):
     return read_gains_json(spec)[0]
 
 
-def pareto_front(x, y):
-    """Indices of the points not dominated in (x, y) (both minimised), sorted by x."""
-    import numpy as np
-
-    order = np.argsort(x)
-    front, best_y = [], np.inf
-    for i in order:
-        if y[i] < best_y:
-            front.append(int(i))
-            best_y = y[i]
-    return np.asarray(front, dtype=int)
-
-
-def plot_error_vs_speed(path, rows):
-    from fivebar_jax.plots.figure import plt, save_figure
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    names = sorted({r["gains"] for r in rows}, key=[r["gains"] for r in rows].index)
-    for k, name in enumerate(names):
-        groups = {}
-        for r in rows:
-            if r["gains"] == name and r["period_s"] is not None:
-                groups.setdefault((r["diameter_m"], r["center_x_m"], r["center_y_m"]), []).append(r)
-        for g, (key, rs) in enumerate(groups.items()):
-            rs = sorted(rs, key=lambda r: r["speed_m_s"])
-            ax.loglog([r["speed_m_s"] for r in rs], [r["rms_error_rad"] for r in rs],
-                      "o-" if g == 0 else "s--", color=f"C{k % 10}", ms=3, lw=1,
-                      label=f"{name}, d={key[0] * 1e3:g} mm, c=({key[1]:g}, {key[2]:g})")
-    ax.set(xlabel="end-effector speed on the circle [m/s]", ylabel="RMS joint error [rad]",
-           title="Tracking error vs speed")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6)
-    return save_figure(fig, path)
-
-
-def plot_pareto(path, tuned):
-    import numpy as np
-
-    from fivebar_jax.plots.figure import plt, save_figure
-
-    x = np.array([t["rms_torque_Nm"] for t in tuned])
-    y = np.array([t["rms_error_rad"] for t in tuned])
-    front = pareto_front(x, y)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.scatter(x, y, c="0.5", s=18, label="tuned gain sets")
-    ax.plot(x[front], y[front], "C0o-", label="Pareto front")
-    for t, xi, yi in zip(tuned, x, y):
-        ax.annotate(f"w={t['effort_weight']:g}", (xi, yi), fontsize=6,
-                    textcoords="offset points", xytext=(3, 3))
-    ax.set(xlabel="RMS torque [N m]", ylabel="RMS joint error [rad]", yscale="log",
-           title="Tracking error vs effort (tuning sweep)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend()
-    return save_figure(fig, path)
-
-
 def _write_csv(path, rows):
     import csv
     import io
@@ -140,21 +84,23 @@ def _write_csv(path, rows):
     return str(path)
 
 
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main)."""
+    return [args.out]
+
+
 def run(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import itertools
-
-    import jax.numpy as jnp
-    import numpy as np
-
     from fivebar_jax.studies import tuning as tu
+    from fivebar_jax.studies.sweep import run_sweep
+    from fivebar_jax.plots.sweep import plot_error_vs_speed, plot_pareto
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.gains_json import read_gains_json
     from fivebar_jax.cli.controller_options import runtime_controller
     from fivebar_jax.control.ctc import Gains
-    from fivebar_jax.progress import progress
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.summary_json import write_summary
 
     if len(args.centers) % 2:
@@ -181,77 +127,23 @@ def run(args) -> int:
         trajs, infos = load_files(args.trajectory, model_p, config.rate_hz)
         train = stack_references(trajs)
         file_refs = [(os.path.basename(i["path"]), t) for i, t in zip(infos, trajs)]
-    # one problem for every tuning run (only the weights change): its kernels compile once
-    base = tu.make_problem(plant_p, model_p, train, config, integrator=args.integrator)
-
-    # 1. tuning sweep over initial gains x effort weights (one compile for all runs)
     gain_sets = [("paper-hardware", Gains.paper_hardware())]
     gain_sets += [(os.path.basename(g), read_gains_json(g)[0]) for g in args.gains]
-    tuned = []
-    inits = {spec: _init_gains(spec) for spec in args.inits}  # bad files fail before tuning
-    runs = list(itertools.product(args.inits, args.effort_weights))
-    for init_spec, w_eff in progress(runs, desc="sweep: tuning", unit="run"):
-        init = inits[init_spec]
-        problem = base.replace(weights=tu.LossWeights(effort=w_eff))
-        gains, rep = tu.tune_gains(plant_p, model_p, problem=problem, init=init,
-                                   steps=args.steps, optimizer=args.optimizer,
-                                   show_progress=False)
-        name = f"tuned[{os.path.basename(init_spec)}, w_effort={w_eff:g}]"
-        gain_sets.append((name, gains))
-        tuned.append({"name": name, "init": init_spec, "effort_weight": w_eff,
-                      "loss": rep["loss"], "initial_loss": rep["initial_loss"],
-                      **{k: v for k, v in gains.to_dict().items()},
-                      "spectral_radius": max(rep["stability"]["spectral_radius"])})
-
-    # 2. evaluation sweep: every gain set on every circle, one batched call per gain set
-    circles = list(itertools.product(args.diameters, centers, args.periods))
-    refs = [tu.paper_circles(model_p, [T], args.eval_duration, config.rate_hz, center=c,
-                             diameter=d, ramp=args.ramp) for d, c, T in circles]
-    refs = tuple(jnp.concatenate([r[k] for r in refs]) for k in range(3))
-    rows = []
-    for name, g in progress(gain_sets, desc="sweep: evaluating", unit="gain set"):
-        ev = tu.evaluate_gains(plant_p, model_p, g, refs, config, args.integrator)
-        for i, (d, c, T) in enumerate(circles):
-            rows.append({"gains": name, "trajectory": "circle", "period_s": T,
-                         "diameter_m": d, "center_x_m": c[0],
-                         "center_y_m": c[1], "speed_m_s": float(np.pi * d / T),
-                         "rms_error_rad": float(np.sqrt(np.mean(ev["rms_error"][i] ** 2))),
-                         "max_error_rad": float(ev["max_error"][i].max()),
-                         "rms_torque_Nm": float(np.sqrt(np.mean(ev["rms_tau"][i] ** 2))),
-                         "max_torque_Nm": float(ev["max_tau_cmd"][i].max()),
-                         "saturated_ticks": int(ev["saturated_ticks"][i].max()),
-                         "failed": bool(ev["failed"][i]),
-                         **{k: v[0] for k, v in g.to_dict().items()}})
-        for label, traj in file_refs:
-            ev = tu.evaluate_gains(plant_p, model_p, g, tuple(x[None] for x in traj.reference),
-                                   config, args.integrator)
-            speed = float(np.max(np.linalg.norm(np.asarray(traj.vxy), axis=-1)))
-            rows.append({"gains": name, "period_s": None, "diameter_m": None,
-                         "center_x_m": None, "center_y_m": None, "speed_m_s": speed,
-                         "rms_error_rad": float(np.sqrt(np.mean(ev["rms_error"][0] ** 2))),
-                         "max_error_rad": float(ev["max_error"][0].max()),
-                         "rms_torque_Nm": float(np.sqrt(np.mean(ev["rms_tau"][0] ** 2))),
-                         "max_torque_Nm": float(ev["max_tau_cmd"][0].max()),
-                         "saturated_ticks": int(ev["saturated_ticks"][0].max()),
-                         "failed": bool(ev["failed"][0]), "trajectory": label,
-                         **{k: v[0] for k, v in g.to_dict().items()}})
-    for t in tuned:  # the Pareto axes: averages over the evaluation circles
-        mine = [r for r in rows if r["gains"] == t["name"]]
-        t["rms_error_rad"] = float(np.sqrt(np.mean([r["rms_error_rad"] ** 2 for r in mine])))
-        t["rms_torque_Nm"] = float(np.sqrt(np.mean([r["rms_torque_Nm"] ** 2 for r in mine])))
+    inits = [(spec, _init_gains(spec)) for spec in args.inits]  # bad files fail before tuning
+    result = run_sweep(plant_p, model_p, train, config, gain_sets, inits, args.effort_weights,
+                       args.diameters, centers, args.periods, args.eval_duration, args.ramp,
+                       file_refs, args.steps, args.optimizer, args.integrator)
+    rows, tuned, gain_sets = result["rows"], result["tuned"], result["gain_sets"]
 
     os.makedirs(args.out, exist_ok=True)
     files = [_write_csv(os.path.join(args.out, "sweep.csv"), rows),
              plot_error_vs_speed(os.path.join(args.out, "error_vs_speed.png"), rows)]
+    front = result["pareto_front"]
     if tuned:
         files.append(_write_csv(os.path.join(args.out, "tuning.csv"), [
             {k: (v if not isinstance(v, list) else " ".join(f"{x:.6g}" for x in v))
              for k, v in t.items()} for t in tuned]))
-        files.append(plot_pareto(os.path.join(args.out, "pareto.png"), tuned))
-        front = pareto_front(np.array([t["rms_torque_Nm"] for t in tuned]),
-                             np.array([t["rms_error_rad"] for t in tuned]))
-    else:
-        front = []
+        files.append(plot_pareto(os.path.join(args.out, "pareto.png"), tuned, front))
     write_summary(os.path.join(args.out, "summary.json"), {
         "rows": rows, "tuned": tuned, "pareto_front": [tuned[i]["name"] for i in front],
         "files": files, "controller": config.to_dict()})
@@ -262,5 +154,5 @@ def run(args) -> int:
                 and (r["center_x_m"], r["center_y_m"]) == centers[0]]
         print(f"{name:<{width}}  " + "  ".join(f"{r['rms_error_rad']:.2e}" for r in mine))
     print(f"(RMS joint error [rad], d = {args.diameters[0] * 1e3:g} mm, centre {centers[0]}); "
-          f"wrote {args.out}/")
+          f"wrote {final_path(args.out)}/")
     return 0

@@ -7,7 +7,9 @@ controller's model is --model-params (default: the same file). The controller ru
 the runtime will (rate, encoder quantisation, velocity estimate, delay): those settings are
 written to the gains JSON ("controller") for ``fivebar export``. Writes the gains JSON
 ("kp", "kv", "ki", the loss, the trajectory set, the stability margins), and in the plots
-folder loss.png, tracking.png, error_by_period.png and summary.json.
+folder loss.png, tracking.png, error_by_period.png and summary.json. Under
+``jax.distributed`` (several processes, scripts/launch.py) the --samples plants spread over
+the processes, every process takes the same steps, and process 0 evaluates and writes.
 """
 
 from __future__ import annotations
@@ -115,6 +117,18 @@ def add_arguments(p):
     p.add_argument("--substeps", type=int, default=1, help="plant substeps per tick")
 
 
+def plots_dir(args) -> str:
+    return args.plots or (os.path.splitext(args.out)[0] + "_tune")
+
+
+def outputs(args):
+    """The files and folders this command writes (checked and replaced as one, cli.main);
+    none in a process other than 0 of a distributed job (process 0 writes them)."""
+    from fivebar_jax.studies import distributed
+
+    return [args.out, plots_dir(args)] if distributed.is_main_process() else []
+
+
 def gain_bounds(args):
     from fivebar_jax.control.stability import GainBounds
 
@@ -176,7 +190,9 @@ def run(args) -> int:
     from fivebar_jax.io.gains_json import file_bytes, file_sha256, params_source_record
     from fivebar_jax.io.params_json import resolve_params
     from fivebar_jax.io.uncertainty_json import read_uncertainty
+    from fivebar_jax.io.outputs import final_path
     from fivebar_jax.io.summary_json import to_jsonable, write_summary
+    from fivebar_jax.studies import distributed
 
     for name in ("duration", "eval_duration", "diameter"):
         if getattr(args, name) is not None and not getattr(args, name) > 0:
@@ -215,6 +231,8 @@ def run(args) -> int:
         integrator=args.integrator, substeps=args.substeps, margin_drives=margin_drives,
         min_gain_margin=args.min_gain_margin, min_phase_margin_deg=args.min_phase_margin,
         allow_saturation=args.allow_saturation)
+    if not distributed.is_main_process():  # one job of several processes: process 0 writes
+        return 0
 
     # before / after on each whole reference (nominal plant), one call per reference
     def evaluate(g):
@@ -232,7 +250,7 @@ def run(args) -> int:
     before, after = evaluate(init), evaluate(gains)
     floor = quantization_rms(model_p)
 
-    out_dir = args.plots or (os.path.splitext(args.out)[0] + "_tune")
+    out_dir = plots_dir(args)
     os.makedirs(out_dir, exist_ok=True)
     ts = [np.arange(len(e)) / config.rate_hz for e in before["error"]]
     figures = [
@@ -310,7 +328,7 @@ def run(args) -> int:
               "the best stable gains: do not load them before checking the margins")
     for label, b, a in zip(labels, rms(before), rms(after)):
         print(f"  {label}: RMS joint error {b:.3g} -> {a:.3g} rad ({b / a:.1f}x)")
-    print(f"  wrote {args.out} and {out_dir}/")
+    print(f"  wrote {final_path(args.out)} and {final_path(out_dir)}/")
     return 0
 
 

@@ -127,6 +127,89 @@ def characteristic_polynomial(kp: float, kv: float, ki: float, dt: float,
     return np.asarray(total)[::-1]
 
 
+def _step_through_lag(h: float, time_constant: float) -> float:
+    """T^2 phi3(h/T) = h^2/2 - T h + T^2 (1 - e^{-h/T}) [s^2]: the double integrator's response
+    at h [s] to a unit step through the first-order current loop (T = 0: h^2/2); phi3 by its
+    series below x = 0.5, where the closed form cancels."""
+    if time_constant <= 0.0:
+        return 0.5 * h * h
+    x = h / time_constant
+    if x < 0.5:  # phi3(x) = x^3/3! - x^4/4! + x^5/5! - ...
+        term, total, k = x**3 / 6.0, 0.0, 3
+        while abs(term) > 1e-18 * abs(total) or k < 6:
+            total += term
+            k += 1
+            term *= -x / k
+        return time_constant**2 * total
+    return 0.5 * h * h - time_constant * h - time_constant**2 * math.expm1(-x)
+
+
+def drive_characteristic_polynomial(kp: float, kv: float, ki: float, dt: float,
+                                    filter_coefficient: float = 0.0, delay_ticks: int = 0,
+                                    latency_fraction: float = 0.0,
+                                    current_time_constant: float = 0.0) -> np.ndarray:
+    """Coefficients in w = z - 1 (highest power first) of one joint's closed loop with the
+    drive of the gain file: the CTC-linearised double integrator behind a first-order current
+    loop (time constant T [s]) whose command arrives ``latency_fraction`` f in [0, 1] of a tick
+    late (the first f dt of each tick still run the previous command), with the controller of
+    ``characteristic_polynomial``.
+
+    The plant's pulse transfer function (modified z-transform of the step response
+    s(t) = t^2/2 - T t + T^2 (1 - e^{-t/T}); delta = (1 - f) dt, p = e^{-dt/T},
+    q = e^{-delta/T}, X = delta^2/2 - T delta + T^2, X - T^2 q = T^2 phi3(delta / T)):
+        P(z) = N(z) / (z (z-1)^2 (z-p)),
+        N(z) = (z-p) [dt^2/2 (z+1) + dt (delta - T)(z-1)] + X (1-p) (z-1)^2
+               + T^2 phi3 (z-1)^3,
+    and 1 + P C z^-d = 0 times dt z^(d+1) (z-1)^3 (z-p)(z-a):
+        dt z^(d+1) (z-1)^3 (z-p)(z-a) + N(z) [kp dt (z-a)(z-1) + kv (1-a)(z-1)^2 + ki dt^2 z (z-a)].
+    With ki = 0 a factor (z-1) (the integral, never fed back) is divided out. Written in
+    w = z - 1 (z-1 = w, z+1 = 2+w, z-a = (1-a)+w, z-p = (1-p)+w) the slow poles, which a high
+    rate puts within 1e-6 of z = 1, are small roots of a polynomial whose low coefficients
+    carry their digits. f = T = 0 is ``characteristic_polynomial`` times dt z^2 / 2. The C
+    loader builds the same polynomial (gainfile.c, fb_joint_drive_stable)."""
+    a, f, tc = filter_coefficient, min(max(latency_fraction, 0.0), 1.0), current_time_constant
+    pm = np.polynomial.polynomial  # lowest power first inside
+    delta = (1.0 - f) * dt
+    one_minus_p = -math.expm1(-dt / tc) if tc > 0 else 1.0
+    t2phi3 = _step_through_lag(delta, tc)
+    x = 0.5 * delta * delta - tc * delta + tc * tc
+    w, zp1, zma, zmp, z = [0.0, 1.0], [2.0, 1.0], [1.0 - a, 1.0], [one_minus_p, 1.0], [1.0, 1.0]
+    inner = [dt * dt, 0.5 * dt * dt + dt * (delta - tc)]  # dt^2/2 (2+w) + dt (delta - T) w
+    num = pm.polyadd(pm.polymul(zmp, inner),
+                     [0.0, 0.0, x * one_minus_p, t2phi3])
+    powers = 3 if ki > 0 else 2
+    lhs = dt * pm.polymul(pm.polymul(pm.polypow(z, delay_ticks + 1), pm.polypow(w, powers)),
+                          pm.polymul(zmp, zma))
+    if ki > 0:
+        fb = pm.polyadd(pm.polyadd(kp * dt * pm.polymul(zma, w), kv * (1.0 - a) * pm.polypow(w, 2)),
+                        ki * dt**2 * pm.polymul(z, zma))
+    else:
+        fb = pm.polyadd(kp * dt * np.asarray(zma), kv * (1.0 - a) * np.asarray(w))
+    return np.asarray(pm.polyadd(lhs, pm.polymul(num, fb)))[::-1]
+
+
+def drive_decay_margin(kp: float, kv: float, ki: float, dt: float,
+                       filter_coefficient: float = 0.0, delay_ticks: int = 0,
+                       latency_fraction: float = 0.0, current_time_constant: float = 0.0,
+                       min_decay_rate: float = DEFAULT_MIN_DECAY_RATE) -> float:
+    """max over the poles z = 1 + w of ``drive_characteristic_polynomial`` of
+    (|z|^2 - 1) - (radius^2 - 1), radius = exp(-min_decay_rate dt): <= 0 iff every pole decays
+    at least at min_decay_rate [1/s]. |z|^2 - 1 = 2 Re w + |w|^2 keeps the digits of the slow
+    poles; the roots are np.roots' polished by Newton steps on the polynomial in w."""
+    c = drive_characteristic_polynomial(kp, kv, ki, dt, filter_coefficient, delay_ticks,
+                                        latency_fraction, current_time_constant)
+    if not np.all(np.isfinite(c)):
+        return math.inf
+    roots = np.roots(c)
+    dc = np.polyder(c)
+    for _ in range(3):
+        d = np.polyval(dc, roots)
+        step = np.where(d != 0, np.polyval(c, roots) / np.where(d != 0, d, 1.0), 0.0)
+        roots = roots - step
+    return float(np.max(2.0 * roots.real + np.abs(roots) ** 2)
+                 - math.expm1(-2.0 * min_decay_rate * dt))
+
+
 def characteristic_polynomial_jnp(kp, kv, ki, dt: float, filter_coefficient: float = 0.0,
                                   delay_ticks: int = 0):
     """``characteristic_polynomial`` in jnp (jit, vmap, any backend); kp, kv, ki scalars."""
@@ -208,6 +291,28 @@ def joints_stable(gains: Gains, config: ControllerConfig | None = None,
     if ok.any():
         rho = spectral_radius(gains, config)
         ok &= rho <= max_spectral_radius(config, min_decay_rate)
+    return ok
+
+
+def joints_stable_with_drive(gains: Gains, config: ControllerConfig | None = None,
+                             latency: float = 0.0, current_time_constant=0.0,
+                             min_decay_rate: float = DEFAULT_MIN_DECAY_RATE) -> np.ndarray:
+    """``joints_stable`` with the drive of the gain file in each joint's loop: ``latency`` [s]
+    from the encoder reading to the applied torque (at most one period: the fraction f of the
+    tick of ``drive_characteristic_polynomial``) and the current loop's time constant [s]
+    (scalar or per joint (2,)). A joint without either is ``joints_stable``'s check, to the
+    bit; one with them is continuous-stable and ``drive_decay_margin`` <= 0."""
+    config = ControllerConfig() if config is None else config
+    tc = np.broadcast_to(np.asarray(current_time_constant, dtype=float), (2,))
+    fraction = float(latency) / config.dt
+    ok = joints_stable(gains, config, min_decay_rate)
+    cont = _continuous_joints(gains)
+    for j, (kp, kv, ki) in enumerate(zip(*_per_joint(gains))):
+        if latency == 0.0 and tc[j] == 0.0:
+            continue
+        ok[j] = bool(cont[j]) and drive_decay_margin(
+            kp, kv, ki, config.dt, config.filter_coefficient, config.delay_ticks, fraction,
+            float(tc[j]), min_decay_rate) <= 0.0
     return ok
 
 

@@ -8,34 +8,28 @@ import json
 import numpy as np
 
 from fivebar_jax.control.ctc import ControllerConfig, Gains, validate_gains
+from fivebar_jax.io.files import (
+    json_bool,
+    json_int,
+    json_number,
+    json_numbers,
+    load_json_input,
+    read_input_bytes,
+)
 
 
 def load_gains_and_bytes(path):
     """(Gains, the whole JSON dict, the file's bytes) of a gains JSON: an object with kp, kv,
     ki, each a list of 2 numbers (joint 2, joint 5), kp, kv > 0, ki >= 0; ValueError with the
     reason otherwise. The bytes are what was parsed (``export`` hashes them for provenance)."""
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        d = json.loads(raw)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: malformed JSON ({exc})") from None
+    d, raw = load_json_input(path)
     if not isinstance(d, dict):
         raise ValueError(f"{path}: the gains JSON must be an object with kp, kv, ki")
     values = {}
     for key in ("kp", "kv", "ki"):
         if key not in d:
             raise ValueError(f"{path}: missing key {key!r} (need kp, kv, ki)")
-        try:
-            v = np.asarray(d[key], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: {key} must be a list of 2 numbers") from None
-        if v.shape != (2,):
-            raise ValueError(f"{path}: {key} must hold 2 values (joint 2, joint 5), got "
-                             f"{v.tolist()}")
-        values[key] = v
+        values[key] = np.asarray(json_numbers(f"{path}: {key}", d[key], length=2))
     try:
         gains = validate_gains(Gains.from_dict(values))
     except ValueError as exc:
@@ -53,7 +47,32 @@ def recorded_controller(doc: dict):
     """The ControllerConfig a gains JSON's "controller" object records (what the gains were
     tuned for); defaults where it has none; ValueError on unknown or bad settings."""
     given = doc.get("controller")
-    return ControllerConfig.from_dict(given if isinstance(given, dict) else {})
+    if given is None:
+        return ControllerConfig()
+    return controller_from_json(given)
+
+
+def controller_from_json(given, where: str = "controller"):
+    """ControllerConfig of a JSON object of its settings, each of its JSON type
+    (``CONTROLLER_TYPES``); ValueError naming ``where.key`` otherwise."""
+    if not isinstance(given, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {json.dumps(given)}")
+    checked = {}
+    for name, v in given.items():
+        kind = CONTROLLER_TYPES.get(name)
+        if kind is None:
+            continue  # ControllerConfig.from_dict names the unknown keys
+        key = f"{where}.{name}"
+        checked[name] = (json_bool(key, v) if kind == "bool" else
+                         json_int(key, v) if kind == "int" else
+                         json_number(key, v, allow_none=kind == "number|null"))
+    return ControllerConfig.from_dict(checked | {k: v for k, v in given.items()
+                                                 if k not in CONTROLLER_TYPES})
+
+
+# ControllerConfig field -> its JSON type (tests check it covers every field)
+CONTROLLER_TYPES = {"rate_hz": "number", "quantize": "bool", "velocity_cutoff_hz": "number|null",
+                    "delay_ticks": "int", "integral_limit": "number", "saturate": "bool"}
 
 
 BUILTIN_PARAMS = ("paper", "virtual")
@@ -123,8 +142,7 @@ def file_bytes(spec) -> bytes | None:
     """The bytes of a params file named on a command line (None for a built-in name)."""
     if spec is None or spec in BUILTIN_PARAMS:
         return None
-    with open(spec, "rb") as f:
-        return f.read()
+    return read_input_bytes(spec)
 
 
 def file_sha256(spec) -> str | None:
@@ -159,8 +177,7 @@ def recorded_trajectory(doc: dict, where: str = "gains JSON"):
     path, sha = files[0].get("abs_path") or files[0].get("path"), files[0].get("sha256")
     if not path or not os.path.exists(path):
         raise ValueError(f"{where}: the training trajectory {path} is gone; give --trajectory")
-    with open(path, "rb") as f:
-        if sha and hashlib.sha256(f.read()).hexdigest() != sha:
-            raise ValueError(f"{where}: the training trajectory {path} changed since tuning "
-                             "(sha256 differs); give --trajectory to export it anyway")
+    if sha and hashlib.sha256(read_input_bytes(path)).hexdigest() != sha:
+        raise ValueError(f"{where}: the training trajectory {path} changed since tuning "
+                         "(sha256 differs); give --trajectory to export it anyway")
     return path

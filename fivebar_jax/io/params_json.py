@@ -3,11 +3,10 @@ reads. One reader and one writer; every problem is a ParamsError naming the file
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from fivebar_jax.io.atomic import write_json_atomic
+from fivebar_jax.io.files import json_numbers, json_sign, json_signs, load_json_input
 from fivebar_jax.model.drive import (
     DRIVE_FIELDS,
     ENCODER_SIDES,
@@ -70,11 +69,8 @@ def drive_from_dict(d, where="params.drive") -> DriveParams:
 
 
 def _numbers(where, v):
-    """float64 array of a JSON number or list of numbers (booleans and strings refused)."""
-    flat = v if isinstance(v, list) else [v]
-    if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
-        raise ParamsError(f"{where}: expected a number or a list of numbers, got {v!r}")
-    return np.asarray(v, dtype=np.float64)
+    """float64 array of a JSON number or list of numbers (booleans, strings, NaN refused)."""
+    return np.asarray(json_numbers(where, v, ParamsError), dtype=np.float64)
 
 
 def params_from_dict(d: dict) -> FiveBarParams:
@@ -92,18 +88,16 @@ def params_from_dict(d: dict) -> FiveBarParams:
         raise ParamsError("params.actuators: must be a JSON object")
     _check_keys("params.actuators", act, set(_ACTUATOR_FIELDS), optional=set())
 
-    def arr(name, v):
-        try:
-            return np.asarray(v, dtype=np.float64)  # as given; JAX casts where used
-        except (TypeError, ValueError) as exc:
-            raise ParamsError(f"params.{name}: not a number or list of numbers ({exc})") from None
-
     p = FiveBarParams(
-        **{n: arr(n, d[n]) for n in _ROBOT_SHAPES},
-        actuators=ActuatorParams(**{n: arr(n, act[n]) for n in _ACTUATOR_FIELDS}),
+        **{n: _numbers(f"params.{n}", d[n]) for n in _ROBOT_SHAPES},
+        actuators=ActuatorParams(**{n: _numbers(f"params.actuators.{n}", act[n])
+                                    for n in _ACTUATOR_FIELDS}),
         drive=drive_from_dict(d["drive"]) if "drive" in d else DriveParams.ideal(),
-        working_mode=tuple(int(s) for s in d.get("working_mode", PAPER_WORKING_MODE)),
-        assembly_mode=int(d.get("assembly_mode", PAPER_ASSEMBLY_MODE)),
+        working_mode=json_signs("params.working_mode",
+                                d.get("working_mode", list(PAPER_WORKING_MODE)), 2,
+                                ParamsError),
+        assembly_mode=json_sign("params.assembly_mode",
+                                d.get("assembly_mode", PAPER_ASSEMBLY_MODE), ParamsError),
     )
     return validate_params(p)
 
@@ -124,17 +118,7 @@ def load_params(path) -> FiveBarParams:
 
 def load_params_and_bytes(path) -> tuple[FiveBarParams, bytes]:
     """(params, the file's bytes) from one read (e.g. to hash exactly what was parsed)."""
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        d = json.loads(raw)
-    except FileNotFoundError:
-        raise ParamsError(f"{path}: no such file") from None
-    except json.JSONDecodeError as exc:
-        raise ParamsError(f"{path}: malformed JSON: {exc.msg} at line {exc.lineno} "
-                          f"column {exc.colno}") from None
-    except UnicodeDecodeError as exc:
-        raise ParamsError(f"{path}: not UTF-8 text ({exc.reason})") from None
+    d, raw = load_json_input(path, ParamsError)
     try:
         return params_from_dict(d), raw
     except ParamsError as exc:

@@ -6,7 +6,17 @@ from __future__ import annotations
 
 from fivebar_jax.io.atomic import write_json_atomic
 from fivebar_jax.io.params_json import params_to_dict
+from fivebar_jax.model.friction import FRICTION_TERMS
 from fivebar_jax.model.params import FiveBarParams, validate_params
+from fivebar_jax.spec.ranges import PHYSICAL_RANGES
+
+
+def _friction_note(term) -> str:
+    """A friction parameter's note: unit (spec.ranges), what it is, whether identify
+    estimates it (model.friction.FRICTION_TERMS)."""
+    note = f"per joint [{PHYSICAL_RANGES[term.name][1]}]" + (f", {term.doc}" if term.doc else "")
+    return note + (" (identify estimates it)" if term.column else "")
+
 
 # field -> what it is, with units; per link: (link 2, link 3, link 4, link 5); per joint:
 # (joint 2, joint 5)
@@ -28,11 +38,7 @@ FIELDS = {
                                 "gear ratio)",
     "actuators.armature": "per joint [kg m^2], rotor + gearbox inertia x gear ratio^2 "
                           "(identify estimates it)",
-    "actuators.viscous": "per joint [N m s/rad] (identify estimates it)",
-    "actuators.coulomb": "per joint [N m] (identify estimates it)",
-    "actuators.stribeck_static": "per joint [N m], breakaway torque above coulomb",
-    "actuators.stribeck_velocity": "per joint [rad/s]",
-    "actuators.coulomb_smoothing": "per joint [rad/s], velocity scale of tanh(w / s)",
+    **{f"actuators.{term.name}": _friction_note(term) for term in FRICTION_TERMS},
     "working_mode": "signs of the legs' elbows, e.g. [-1, 1] elbows out",
     "assembly_mode": "+1 or -1: which of the two closures of the loop",
 }

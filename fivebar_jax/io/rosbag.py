@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fivebar_jax.io.files import is_number, json_number, read_input_bytes
+
 from fivebar_jax.io.log_csv import ALL_COLUMNS, write_log
 
 REQUIRED = ("theta2", "theta5", "tau2", "tau5")
@@ -113,17 +115,19 @@ def _source(where, d, kind) -> Source:
             raise BagError(f"{where}: needs {key} (a string)")
     if d.get("joint") is not None and d.get("index") is not None:
         raise BagError(f"{where}: give joint or index, not both")
-    if d.get("index") is not None and not (isinstance(d["index"], int) and d["index"] >= 0):
+    if d.get("index") is not None and not (isinstance(d["index"], int)
+                                           and not isinstance(d["index"], bool)
+                                           and d["index"] >= 0):
         raise BagError(f"{where}: index must be an integer >= 0")
+    if d.get("joint") is not None and not isinstance(d["joint"], str):
+        raise BagError(f"{where}: joint must be a string (the joint's name)")
     unit = d.get("unit")
     default = {"angle": "rad", "rate": "rad/s", "torque": "N m", "current": "A"}.get(kind)
     unit = default if unit is None else str(unit)
     if kind in UNITS and unit not in UNITS[kind]:
         raise BagError(f"{where}: unit {unit!r} is not one of {list(UNITS[kind])}")
-    try:
-        scale, offset = float(d.get("scale", 1.0)), float(d.get("offset", 0.0))
-    except (TypeError, ValueError):
-        raise BagError(f"{where}: scale and offset must be numbers") from None
+    scale = json_number(f"{where}.scale", d.get("scale", 1.0), BagError)
+    offset = json_number(f"{where}.offset", d.get("offset", 0.0), BagError)
     return Source(topic=d["topic"], field=d["field"], joint=d.get("joint"),
                   index=d.get("index"), unit=unit, scale=scale, offset=offset)
 
@@ -134,10 +138,7 @@ def read_mapping(path) -> Mapping:
 
     path = str(path)
     try:
-        with open(path) as f:
-            d = yaml.safe_load(f)
-    except FileNotFoundError:
-        raise BagError(f"{path}: no such file") from None
+        d = yaml.safe_load(read_input_bytes(path, BagError))
     except yaml.YAMLError as exc:
         raise BagError(f"{path}: malformed YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(d, dict) or not isinstance(d.get("columns"), dict):
@@ -160,7 +161,7 @@ def read_mapping(path) -> Mapping:
         raise BagError(f"{path}: stamp must be one of {list(STAMPS)}, got {stamp!r}")
     for key in ("rate_hz", "max_gap_s"):
         v = d.get(key)
-        if v is not None and not (isinstance(v, (int, float)) and v > 0):
+        if v is not None and not (is_number(v) and v > 0):
             raise BagError(f"{path}: {key} must be a number > 0, got {v!r}")
     delay = d.get("delay")
     if delay is not None:

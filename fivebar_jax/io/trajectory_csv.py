@@ -36,6 +36,8 @@ import io
 
 import numpy as np
 
+from fivebar_jax.io.files import read_input_bytes
+
 from fivebar_jax.io.atomic import write_text_atomic
 from fivebar_jax.model.params import FiveBarParams
 
@@ -96,14 +98,9 @@ def _fail(path, msg):
 def read_trajectory_file(path) -> TrajectoryFile:
     """Parse a trajectory file (no robot needed); TrajectoryFileError with the reason."""
     path = str(path)
+    raw = read_input_bytes(path, TrajectoryFileError)
     try:
-        with open(path, "rb") as f:
-            raw = f.read()
         text = raw.decode("utf-8")
-    except FileNotFoundError:
-        _fail(path, "no such file")
-    except IsADirectoryError:
-        _fail(path, "is a folder, not a trajectory CSV")
     except UnicodeDecodeError:
         _fail(path, "not a text file")
     directives, header, rows, lines = {}, None, [], []

@@ -94,6 +94,15 @@ def concretely_zero(x) -> bool:
         return False
 
 
+def concretely_nonzero(x) -> bool:
+    """Whether x is known (not traced) to have a nonzero entry."""
+    try:
+        return bool(np.any(np.asarray(x) != 0))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerBoolConversionError):
+        return False
+
+
 def is_ideal(drive: DriveParams) -> bool:
     """Whether the drive is the ideal one (rigid, zero latency and current-loop lag). Needs
     concrete values (outside jit); traced values count as not ideal."""

@@ -5,7 +5,8 @@ Everything is inside the one file, so it opens offline and can be sent as it is:
 numbers from its JSON summary, the figures (PNG, inline as base64), an animation of the robot
 following the path (``plots.animation``, inline), the SHA-256 of every file in the folder and
 every hash the summaries record about their inputs (logs, params, gains, trajectory files,
-bags), and the warnings the summaries call for.
+bags), the warnings the summaries call for, and for a Monte Carlo run with ``--spec`` the
+probability of meeting the spec with its interval, as the section's first line.
 
 Stages are recognised by file name, anywhere under RUN_DIR: ``pipeline.json``,
 ``*.report.json`` (identify), ``summary.json`` / ``*_summary.json`` (simulate, tune,
@@ -37,7 +38,8 @@ td,th{border:1px solid #ddd;padding:2px 6px;text-align:left;vertical-align:top}
 td.n{font-family:monospace;text-align:right}code{font-size:0.85em}
 .warn{background:#fff3cd;border:1px solid #e0c36a;padding:0.5em 1em}
 .ok{background:#e8f5e9;border:1px solid #9c9;padding:0.5em 1em}
-img{max-width:100%;border:1px solid #eee;margin:4px 0}"""
+img{max-width:100%;border:1px solid #eee;margin:4px 0}
+.headline{font-weight:bold;font-size:1.05em}"""
 
 
 def _fmt(v) -> str:
@@ -81,6 +83,25 @@ def flatten(d, prefix="") -> list:
     else:
         rows.append((prefix, d))
     return rows
+
+
+def spec_headline(d) -> str | None:
+    """The Monte Carlo probability of meeting the user's spec, as one sentence, from a
+    summary's ``spec`` (``fivebar montecarlo --spec``; docs/formats.md); None when the
+    summary has none (or it lacks a key the sentence needs)."""
+    sp = d.get("spec") if isinstance(d, dict) else None
+    if not isinstance(sp, dict):
+        return None
+    try:
+        lo, hi = (float(x) for x in sp["interval"])
+        bounds = ", ".join(f"{k} <= {float(b['bound']):g} {b['unit']}"
+                           for k, b in sp["spec"].items())
+        return (f"P(meeting the spec: {bounds}) = {100 * float(sp['p']):.2f} % "
+                f"({int(sp['n_meeting'])} of {int(sp['n'])} rollouts); "
+                f"{100 * float(sp['confidence']):g} % interval {100 * lo:.2f} to "
+                f"{100 * hi:.2f} % ({sp.get('method', 'clopper-pearson')})")
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
 
 
 def _sha256(path) -> str:
@@ -196,7 +217,7 @@ def collect_run(run_dir) -> dict:
             if kind == "pipeline":
                 d = {"seconds": d.get("seconds")}
             sections.append({"kind": kind, "file": rel, "folder": folder,
-                             "numbers": flatten(d)})
+                             "numbers": flatten(d), "headline": spec_headline(d)})
             warnings += _warnings(kind, rel, d)
     def order(sec):
         top = sec["file"].split(os.sep)[0] if os.sep in sec["file"] else sec["kind"]
@@ -228,7 +249,7 @@ def find_motion(run_dir):
     log with a reference (``log.csv`` of simulate, the logs), or (None, None)."""
     candidates = []
     for folder, dirs, names in os.walk(run_dir):
-        dirs[:] = sorted(d for d in dirs if d != "rt-build")
+        dirs[:] = sorted(d for d in dirs if d != "rt-build" and not d.startswith("."))
         for name in sorted(names):
             if name.endswith(".csv"):
                 rank = 0 if name == "run.csv" else 1 if name == "log.csv" else 2
@@ -262,6 +283,9 @@ def params_for(run_dir, log_path):
     from fivebar_jax.model.params import FiveBarParams
 
     for folder, _, names in sorted(os.walk(run_dir)):
+        rel = os.path.relpath(folder, run_dir)
+        if rel != "." and any(part.startswith(".") for part in rel.split(os.sep)):
+            continue  # e.g. a command's temporary folder
         if "params.json" in names:
             path = os.path.join(folder, "params.json")
             try:
@@ -292,16 +316,19 @@ def _img(path_or_bytes, mime="image/png", alt="") -> str:
 
 def render_html(run: dict, animation_path=None, animation_note="") -> str:
     """The report as one HTML string (no external references)."""
+    from fivebar_jax.io.outputs import final_path
+
     e = html.escape
+    run_dir = final_path(run["run_dir"])  # where the folder will be, when it is being written
     out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-           f"<title>fivebar report: {e(os.path.basename(run['run_dir']))}</title>",
+           f"<title>fivebar report: {e(os.path.basename(run_dir))}</title>",
            f"<style>{CSS}</style></head><body>",
-           f"<h1>fivebar report: {e(run['run_dir'])}</h1>",
+           f"<h1>fivebar report: {e(run_dir)}</h1>",
            f"<p>Written {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC "
            f"from {len(run['sections'])} summaries and {len(run['files'])} files. Errors "
-           "named rms_error / max_error are of the true joint angle in simulations (tune, "
-           "Monte Carlo, simulate) and of the encoder reading in the C runtime's "
-           "statistics (run.json).</p>"]
+           "named rms_error / max_error are of the true joint angle (tune, Monte Carlo, "
+           "simulate); the C runtime's statistics (run.json) are of the encoder reading "
+           "the controller sees (*_error_encoder_reading_rad).</p>"]
     if run["warnings"]:
         out.append('<div class="warn"><b>Warnings</b><ul>'
                    + "".join(f"<li>{e(w)}</li>" for w in run["warnings"]) + "</ul></div>")
@@ -313,6 +340,8 @@ def render_html(run: dict, animation_path=None, animation_note="") -> str:
         out.append(f"<p>{e(animation_note)}</p>" + _img(animation_path, mime, "animation"))
     for s in run["sections"]:
         out.append(f"<h2>{e(s['kind'])}: <code>{e(s['file'])}</code></h2>")
+        if s.get("headline"):
+            out.append(f'<p class="headline">{e(s["headline"])}</p>')
         if s["numbers"]:
             out.append("<table><tr><th>quantity</th><th>value</th></tr>" + "".join(
                 f"<tr><td>{e(k)}</td><td class=\"n\">{e(_fmt(v))}</td></tr>"

@@ -45,7 +45,8 @@ STATUS = (
            "a value outside its physical range or allowed set, or an impossible geometry"),
     Status("FB_ERR_SAMPLED_DATA_UNSTABLE", 17, "gains unstable at the file's rate",
            "a joint's discrete closed loop (encoder differences, filter, integral, hold, "
-           "delay at controller.rate_hz) has a pole outside the decay bound"),
+           "delay at controller.rate_hz, the [drive] latency and current loop) has a pole "
+           "outside the decay bound"),
     Status("FB_ERR_RATE_MISMATCH", 18, "rate differs from the tuning",
            "controller.rate_hz is not the controller.tuned_rate_hz the gains were tuned for"),
     Status("FB_ERR_SATURATION_OFF", 19, "saturation off",
@@ -63,7 +64,8 @@ STATUS = (
 class Fault:
     """One latched runtime fault: ``name`` as printed and logged (C ``FB_FAULT_<NAME>``),
     ``stop``: "zero" (zero torque at once: the readings or the output cannot be trusted) or
-    "controlled" (the stop that ``limits.stop_mode`` selects: decelerate and hold, or zero)."""
+    "controlled" (the readings can be trusted: decelerate to rest, along the reference's path
+    where the reference can be trusted, then what ``limits.stop_mode`` selects: hold or zero)."""
 
     name: str
     number: int
@@ -73,7 +75,7 @@ class Fault:
 
 FAULTS = (
     Fault("none", 0, "zero", "no fault"),
-    Fault("nonfinite", 1, "zero", "NaN/inf in a reading, a reference or a torque"),
+    Fault("nonfinite", 1, "zero", "NaN/inf in a reading or a torque"),
     Fault("encoder_lost", 2, "zero", "the hardware reported no valid encoder reading"),
     Fault("overspeed", 3, "zero", "raw encoder velocity beyond limits.max_velocity"),
     Fault("singularity", 4, "zero",
@@ -90,6 +92,10 @@ FAULTS = (
           "limits.overrun_limit late ticks in a row (the encoder read more than 1.5 periods "
           "after the previous one, or on hardware a tick that ended past its deadline)"),
     Fault("torque_write", 9, "zero", "the hardware refused a torque command"),
+    Fault("reference", 10, "controlled",
+          "a reference mid-run that is NaN/inf, faster than limits.max_velocity or jumps more "
+          "than max_velocity allows in a tick (the stop then decelerates each joint from its "
+          "measured velocity: the path cannot be trusted)"),
 )
 
 

@@ -32,7 +32,9 @@ class Key:
     """``kind``: "f" float (C double), "i" integer (C int, |x| < 2^31), "b" boolean (C int),
     "s" string (C char[STR_MAX + 1]); ``count``: 0 scalar, else the array length; ``range``:
     the values allowed (checked by the "ranges" rule; None: any); ``form`` of a string: "any",
-    "name" (1..STR_MAX of [A-Za-z0-9_.-]) or "hex64" (64 lowercase hex digits)."""
+    "name" (1..STR_MAX of [A-Za-z0-9_.-]) or "hex64" (64 lowercase hex digits); ``default``:
+    None, the key is required; else the key is optional and an absent one reads as this value
+    (a float, or a tuple of ``count`` floats; a section whose keys all have one may be absent)."""
 
     name: str
     kind: str
@@ -41,6 +43,7 @@ class Key:
     doc: str
     range: Range | None = None
     form: str = "any"
+    default: float | tuple | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,9 +80,9 @@ class FileLayout:
         return [(s, k) for s in self.sections for k in s.keys]
 
 
-def _physical(name: str, count: int, doc: str, kind: str = "f") -> Key:
+def _physical(name: str, count: int, doc: str, kind: str = "f", default=None) -> Key:
     rng, unit = PHYSICAL_RANGES[name]
-    return Key(name, kind, count, unit, doc, rng)
+    return Key(name, kind, count, unit, doc, rng, default=default)
 
 
 PROVENANCE = Section("provenance", "Where this file came from.", (
@@ -146,6 +149,17 @@ ACTUATORS = Section("actuators", "Drive train per joint (fivebar_jax.model.param
                     tuple(_physical(n, 2, d) for n, d in _ACTUATOR_DOCS),
                     "fb_actuators", "model.act")
 
+DRIVE = Section("drive", "What the drive adds between the torque command and the joint "
+                "(fivebar_jax.model.drive.DriveParams), as far as the loader's sampled-data rule "
+                "models it; optional: absent keys are the ideal drive (written only when it is "
+                "not ideal). The transmission's stiffness, damping and backlash and the encoder's "
+                "side are not here: the rule and the monitors do not use them.", (
+    _physical("latency", 0, "from the encoder reading to the applied torque; at most one "
+              "period (whole ticks are controller.delay_ticks)", default=0.0),
+    _physical("current_time_constant", 2, "first-order current (torque) loop; 0: ideal",
+              default=(0.0, 0.0)),
+), "fb_drive", "drive")
+
 GAIN_RULES = (
     Rule("finite", "FB_ERR_NONFINITE", "every number finite"),
     Rule("gain_signs", "FB_ERR_NONPOSITIVE_GAIN", "kp > 0, kv > 0, ki >= 0"),
@@ -158,9 +172,12 @@ GAIN_RULES = (
     Rule("saturation_on", "FB_ERR_SATURATION_OFF", "controller.saturate is true"),
     Rule("rate_matches_tuning", "FB_ERR_RATE_MISMATCH",
          "controller.rate_hz equals controller.tuned_rate_hz"),
+    Rule("drive_latency", "FB_ERR_INVALID_VALUE",
+         "drive.latency at most one period at controller.rate_hz"),
     Rule("sampled_data_stability", "FB_ERR_SAMPLED_DATA_UNSTABLE",
-         "each joint's discrete loop at rate_hz (fivebar_jax.control.stability.joints_stable): "
-         "spectral radius <= exp(-SAMPLED_DATA_MIN_DECAY_RATE dt)"),
+         "each joint's discrete loop at rate_hz, with the [drive] latency and current loop "
+         "(fivebar_jax.control.stability.joints_stable_with_drive): spectral radius <= "
+         "exp(-SAMPLED_DATA_MIN_DECAY_RATE dt)"),
     Rule("model_hash", "FB_ERR_MODEL_HASH",
          "robot.model_sha256 equals the SHA-256 of the model and actuator values"),
 )
@@ -171,7 +188,7 @@ GAIN_FILE = FileLayout(
     "fivebar-gains/2", "fb_gain_file",
     "Everything the robot loads: gains, controller settings, monitor limits, the model the CTC "
     "law inverts, the robot's identity and provenance.",
-    (PROVENANCE, ROBOT, CONTROLLER, GAINS, LIMITS, MODEL, ACTUATORS), GAIN_RULES)
+    (PROVENANCE, ROBOT, CONTROLLER, GAINS, LIMITS, MODEL, ACTUATORS, DRIVE), GAIN_RULES)
 
 PLANT_FILE = FileLayout(
     "fivebar-plant/1", "fb_plant_file",

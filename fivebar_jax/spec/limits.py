@@ -45,13 +45,18 @@ RUNTIME_LIMITS = (
     RuntimeLimit("overrun_limit", "i", 0, Range(1, 1000), "ticks", "3",
                  "that many consecutive overruns: overrun fault"),
     RuntimeLimit("stop_mode", "i", 0, Range(allowed=(STOP_ZERO, STOP_HOLD)), "-", "1 (hold)",
-                 "controlled stop: 0 zero torque, 1 decelerate at stop_deceleration from the "
-                 "measured velocity, then hold the position (CTC with gravity compensation)"),
+                 "after the controlled stop's deceleration to rest: 0 zero torque, 1 hold the "
+                 "position (CTC at rest: the model's gravity compensated) for hold_time, then "
+                 "zero torque"),
     RuntimeLimit("stop_deceleration", "f", 2, Range(1e-1, 1e4), "rad/s^2",
                  "max_velocity / 0.5 s",
-                 "joint deceleration of the controlled stop"),
+                 "peak joint deceleration of the controlled stop: along the path the reference "
+                 "is time-scaled to rest over 1.5 max_j |omega_ref_j| / stop_deceleration_j "
+                 "(smoothstep of the path speed); otherwise each joint decelerates at it from "
+                 "its measured velocity"),
     RuntimeLimit("hold_time", "f", 0, Range(0.0, 3600.0), "s", "1 s",
-                 "how long the controlled stop holds before the torque goes to zero"),
+                 "how long the controlled stop holds at rest (stop_mode 1) before the torque "
+                 "goes to zero"),
 )
 
 

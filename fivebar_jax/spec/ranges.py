@@ -73,3 +73,12 @@ RATING = {
     "velocity_rad_s": 6000.0 * 2.0 * math.pi / 60.0 / 66.0,
     "tolerance": 1e-6,
 }
+
+# What ``fivebar identify`` may return, against the prior it was given (CAD masses and
+# inertias, the datasheet's rotor inertia as armature): an identified link mass, link inertia
+# or armature outside ratio x the prior's value is a torque logged in another unit (mN m for
+# N m), a log of another robot or a fit that ran off, and is refused (Python only). Two
+# orders of magnitude: a short, poorly exciting run moves a link's inertia to 0.06 x the CAD
+# value and is still a fit of this robot.
+IDENTIFIED_TO_PRIOR = {"ratio": Range(0.01, 100.0),
+                       "fields": ("mass", "inertia", "armature")}

@@ -11,7 +11,10 @@ process's own shards, each process runs the rollouts of its own devices, and ``g
 every process the whole result (a collective: gloo between CPU processes). Every process must
 make the same calls with the same inputs. Rollout k draws its plant from ``fold_in(seed, k)``
 whatever device runs it, so the statistics equal a single process's.
-``scripts/launch_montecarlo.py`` starts ``fivebar montecarlo`` this way.
+The tuner spreads its sampled plants the same way at the host level (``tuning.spread``): each
+process evaluates its ``share`` of them, ``stack`` hands every process all the pieces, and every
+process takes the same step. ``scripts/launch.py`` starts ``fivebar montecarlo`` and
+``fivebar tune`` this way.
 """
 
 from __future__ import annotations
@@ -43,6 +46,27 @@ def gather(tree):
     from jax.experimental import multihost_utils
 
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+
+
+def stack(tree):
+    """Every process's value of each leaf of ``tree`` (host arrays, of one shape and dtype in
+    every process), stacked in process order: numpy arrays (P, ...) in every process (an
+    all-gather across processes; (1, ...) on one)."""
+    if jax.process_count() == 1:
+        return jax.tree.map(lambda x: np.asarray(x)[None], tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=False))
+
+
+def share(n: int, process_id: int | None = None, num_processes: int | None = None):
+    """This process's share of n items spread over the processes in order: the indices
+    (m,) with m = ceil(n / P), process i's being i m .. i m + m - 1, clipped to n - 1 (the
+    last shares padded with copies of the last item, so every share has one shape)."""
+    p = jax.process_count() if num_processes is None else num_processes
+    i = jax.process_index() if process_id is None else process_id
+    m = -(-n // p)
+    return np.minimum(np.arange(i * m, (i + 1) * m), n - 1)
 
 
 def is_main_process() -> bool:

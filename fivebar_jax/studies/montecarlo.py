@@ -1,13 +1,18 @@
 """Batched closed-loop Monte Carlo under sampled plant uncertainty, sharded over devices.
 
-Each rollout i draws its plant from ``jax.random.fold_in(PRNGKey(seed), i)`` alone (masses,
-inertias, armature, friction, payload at P, optional encoder noise, optional extra tick of
-actuation delay), so the statistics depend on (seed, n) only, not on the number of devices or
-the order of evaluation (up to round-off where XLA vectorises a batch differently). Batches
-are chunked (bounded memory) and each chunk is sharded over all devices along its batch axis
-with ``jax.sharding`` (one code path for one or many devices). Studies without encoder noise
-or random delay run through the fused kernel body (``fused.fused_summary_rollout``: Pallas on
-a GPU, a component-wise XLA loop elsewhere); the others through ``rollout.rollout``.
+Each rollout i draws its plant from ``rollout_keys(seed, i)`` alone (masses, inertias,
+armature, friction, payload at P, optional encoder noise, optional extra tick of actuation
+delay, optional link-length, base-distance and encoder-offset errors), so the statistics depend
+on (seed, n) only, not on the number of devices or the order of evaluation (up to round-off
+where XLA vectorises a batch differently). The inertia and friction come either from relative
+widths around the nominal (``Uncertainty``) or from the identification's estimate and
+covariance (``identified.IdentifiedLaw``). Batches are chunked (bounded memory) and each chunk
+is sharded over all devices along its batch axis with ``jax.sharding`` (one code path for one
+or many devices). Studies without encoder noise, offset or random delay run through the fused
+kernel body (``fused.fused_summary_rollout``: Pallas on a GPU, a component-wise XLA loop
+elsewhere); the others through ``rollout.rollout``. With a specification
+(``requirements.Spec``) a study also reports P(meeting it) and re-runs its worst cases in full
+(``worst_cases``).
 
 The uncertainty model (``Uncertainty``, ``UncertainPlant``) is shared with robust tuning.
 """
@@ -30,14 +35,10 @@ from fivebar_jax.sim import rollout as ro
 from fivebar_jax.control import trajectories as tr
 from fivebar_jax.model.drive import concretely_zero
 from fivebar_jax.model.params import FiveBarParams
+from fivebar_jax.model.standard_vector import params_from_vector
 from fivebar_jax.studies import distributed
 from fivebar_jax.struct import pytree_dataclass, static_field
-from fivebar_jax.sim.plants.analytic import AnalyticPlant
-from fivebar_jax.sim.plants.drive import (
-    DrivePlant,
-    LatencyPlant,
-    encoder_angle,
-)
+from fivebar_jax.sim.plants.drive import encoder_angle, make_plant
 
 PERCENTILES = (5, 50, 95, 99)
 
@@ -58,6 +59,12 @@ class Uncertainty:
     gives every plant a compliant transmission (the nominal's encoder side).
     ``conservative_drive`` fills the ranges a robot whose drive was not measured should be
     safe for.
+
+    Kinematic tolerances, each None (exact) or a half-width of a uniform error: link_length
+    [m] on each of L2..L5, base_distance [m] on L1 (the plant's geometry; the controller keeps
+    the nominal's), encoder_offset [rad] per joint, added to the encoder's reading of the true
+    angle (a homing / calibration error: the loop then tracks the offset angle).
+    ``with_kinematic_tolerances`` fills them from ``KINEMATIC_TOLERANCES``.
     """
 
     mass: float = 0.05
@@ -74,9 +81,13 @@ class Uncertainty:
     stiffness: tuple | None = None
     damping: tuple | None = None
     backlash: tuple | None = None
+    link_length: float | None = None
+    base_distance: float | None = None
+    encoder_offset: float | None = None
 
     _RELATIVE = ("mass", "inertia", "com_distance", "armature", "viscous", "coulomb")
     _DRIVE = ("latency", "current_time_constant", "stiffness", "damping", "backlash")
+    _KINEMATIC = ("link_length", "base_distance", "encoder_offset")
 
     def __post_init__(self):
         for name in self._RELATIVE:
@@ -102,11 +113,26 @@ class Uncertainty:
                                  f"got {r}")
         if self.stiffness is not None and self.stiffness[0] <= 0:
             raise ValueError("Uncertainty.stiffness: the low end must be > 0")
+        for name in self._KINEMATIC:
+            r = getattr(self, name)
+            if r is None:
+                continue
+            if isinstance(r, bool) or not isinstance(r, (int, float, np.floating, np.integer)):
+                raise ValueError(f"Uncertainty.{name}: expected a number, got {r!r}")
+            object.__setattr__(self, name, float(r))
+            if not (0 <= r < KINEMATIC_LIMITS[name] and math.isfinite(r)):
+                raise ValueError(f"Uncertainty.{name}: half-width must be in "
+                                 f"[0, {KINEMATIC_LIMITS[name]:g}), got {r}")
 
     @property
     def samples_drive(self) -> bool:
         """Whether any drive quantity is sampled."""
         return any(getattr(self, n) is not None for n in self._DRIVE)
+
+    @property
+    def samples_geometry(self) -> bool:
+        """Whether the plants' link lengths are drawn."""
+        return bool(self.link_length or self.base_distance)
 
     @property
     def samples_transmission(self) -> bool:
@@ -124,6 +150,12 @@ class Uncertainty:
                     "stiffness": (2000.0, 10000.0), "damping": (0.3, 1.5),
                     "backlash": (0.0, math.radians(0.2))}
         return dataclasses.replace(self, **{**defaults, **given})
+
+    def with_kinematic_tolerances(self) -> "Uncertainty":
+        """These ranges with each kinematic tolerance not given set from
+        ``KINEMATIC_TOLERANCES``."""
+        return dataclasses.replace(self, **{n: v for n, v in KINEMATIC_TOLERANCES.items()
+                                            if getattr(self, n) is None})
 
     @staticmethod
     def none() -> "Uncertainty":
@@ -151,9 +183,18 @@ class Uncertainty:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
-def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
+# The kinematic tolerances a robot's build is assumed to hold when none are given (half-widths
+# of uniform errors): machined links and base to +-0.1 mm and +-0.2 mm (ISO 2768-m is +-0.2 mm
+# over 120-400 mm), encoders homed to +-0.5 mrad (+-0.03 deg) of the links' zero.
+KINEMATIC_TOLERANCES = {"link_length": 1e-4, "base_distance": 2e-4, "encoder_offset": 5e-4}
+# Upper bounds of the tolerances (exclusive): beyond them a "tolerance" is a different robot.
+KINEMATIC_LIMITS = {"link_length": 0.01, "base_distance": 0.01, "encoder_offset": 0.1}
+
+
+def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty, law=None):
     """The leaves one plant draws: ({link field: value}, {actuator field: value},
-    {drive field: value})."""
+    {drive field: value}). law: an ``identified.IdentifiedLaw`` or None; given, the link
+    inertia and the friction are its draw (the relative widths are not used)."""
     keys = jax.random.split(key, 8)
 
     def scale(k, x, r):
@@ -163,13 +204,26 @@ def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
     a = nominal.actuators
     lo, hi = unc.payload_mass
     payload = jax.random.uniform(keys[6], (), nominal.dtype, lo, hi)
-    links = {"mass": scale(keys[0], nominal.mass, unc.mass),
-             "inertia": scale(keys[1], nominal.inertia, unc.inertia),
-             "com_distance": scale(keys[2], nominal.com_distance, unc.com_distance),
-             "payload_mass": jnp.asarray(nominal.payload_mass) + payload}
-    actuators = {"armature": scale(keys[3], a.armature, unc.armature),
-                 "viscous": scale(keys[4], a.viscous, unc.viscous),
-                 "coulomb": scale(keys[5], a.coulomb, unc.coulomb)}
+    if law is None:
+        links = {"mass": scale(keys[0], nominal.mass, unc.mass),
+                 "inertia": scale(keys[1], nominal.inertia, unc.inertia),
+                 "com_distance": scale(keys[2], nominal.com_distance, unc.com_distance),
+                 "payload_mass": jnp.asarray(nominal.payload_mass) + payload}
+        actuators = {"armature": scale(keys[3], a.armature, unc.armature),
+                     "viscous": scale(keys[4], a.viscous, unc.viscous),
+                     "coulomb": scale(keys[5], a.coulomb, unc.coulomb)}
+    else:  # (fold_in: the other draws of a key stay those of a study without the law)
+        drawn = params_from_vector(law.sample_vector(jax.random.fold_in(key, _LAW_STREAM),
+                                                     nominal.dtype), nominal)
+        links = {"mass": drawn.mass, "inertia": drawn.inertia,
+                 "com_distance": drawn.com_distance, "com_angle": drawn.com_angle,
+                 "payload_mass": payload}  # (the estimate holds the logged payload in link 3)
+        actuators = {n: getattr(drawn.actuators, n) for n in ("armature", "viscous", "coulomb")}
+    if unc.samples_geometry:
+        half = jnp.asarray([unc.base_distance or 0.0] + [unc.link_length or 0.0] * 4,
+                           nominal.dtype)
+        links["lengths"] = jnp.asarray(nominal.lengths) + half * jax.random.uniform(
+            jax.random.fold_in(key, _GEOMETRY_STREAM), (5,), nominal.dtype, -1.0, 1.0)
     drive = {}
     dkeys = jax.random.split(keys[7], len(Uncertainty._DRIVE))
     for k, name in zip(dkeys, Uncertainty._DRIVE):
@@ -183,6 +237,9 @@ def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty):
         else:
             drive[name] = jax.random.uniform(k, shape, nominal.dtype, r[0], r[1])
     return links, actuators, drive
+
+
+_LAW_STREAM, _GEOMETRY_STREAM, _OFFSET_STREAM = 1001, 1002, 1003
 
 
 def drive_structure(nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
@@ -199,17 +256,20 @@ def _with_leaves(nominal: FiveBarParams, leaves) -> FiveBarParams:
                            drive=nominal.drive.replace(**drive))
 
 
-def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
-    """One plant drawn around ``nominal``; pure in ``key`` (vmap over keys for a batch)."""
+def sample_plant_params(key, nominal: FiveBarParams, unc: Uncertainty,
+                        law=None) -> FiveBarParams:
+    """One plant drawn around ``nominal`` (law: see ``_sampled_leaves``); pure in ``key``
+    (vmap over keys for a batch)."""
     nominal = drive_structure(nominal, unc)
-    return _with_leaves(nominal, _sampled_leaves(key, nominal, unc))
+    return _with_leaves(nominal, _sampled_leaves(key, nominal, unc, law))
 
 
-def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty) -> FiveBarParams:
+def sample_plant_batch(keys, nominal: FiveBarParams, unc: Uncertainty,
+                       law=None) -> FiveBarParams:
     """``sample_plant_params`` for each of the keys (B,): the sampled leaves get a leading (B,)
-    axis, the others (geometry, gravity, ...) stay shared."""
+    axis, the others (gravity, the drive train's data, ...) stay shared."""
     nominal = drive_structure(nominal, unc)
-    return _with_leaves(nominal, jax.vmap(lambda k: _sampled_leaves(k, nominal, unc))(keys))
+    return _with_leaves(nominal, jax.vmap(lambda k: _sampled_leaves(k, nominal, unc, law))(keys))
 
 
 def _study_keys(key):
@@ -222,13 +282,15 @@ class UncertainPlant:
     """A plant seen through an imperfect sensor and actuation path.
 
     noise: (T, 2) [rad] added to the encoder's angle at tick k (None: exact reading); the state
-    counts the ticks to index it. extra_delay: bool (traced, so it vmaps): apply each torque one
-    tick late. ``observe`` gives the true link angle, ``encoder_angle`` the noisy one.
+    counts the ticks to index it. offset: (2,) [rad] added to every reading (None: 0; the
+    encoder's zero is off the link's). extra_delay: bool (traced, so it vmaps): apply each
+    torque one tick late. ``observe`` gives the true link angle, ``encoder_angle`` the reading.
     """
 
     inner: Any
     extra_delay: Any
     noise: Any = None
+    offset: Any = None
 
     @property
     def params(self):
@@ -246,6 +308,8 @@ class UncertainPlant:
         theta = encoder_angle(self.inner, s)
         if self.noise is not None:
             theta = theta + self.noise[jnp.minimum(k, self.noise.shape[0] - 1)]
+        if self.offset is not None:
+            theta = theta + self.offset
         return theta
 
     def step(self, state, tau, dt):
@@ -270,6 +334,7 @@ class MonteCarloSetup:
     drive_substeps: int = static_field(4)
     backlash_smoothing: float = static_field(0.0)
     structure: tuple | None = static_field(None)
+    law: Any = None  # identified.IdentifiedLaw: the inertia and friction drawn from it
 
     def __post_init__(self):
         # the plants' structure (static: jit traces the params) from the concrete nominal
@@ -282,15 +347,24 @@ def sampled_plant(setup: MonteCarloSetup, key):
     """The i-th study's plant (an ``UncertainPlant``) from its key."""
     k_par, k_delay, k_noise = _study_keys(key)
     unc = setup.uncertainty
-    params = sample_plant_params(k_par, setup.nominal, unc)
+    params = sample_plant_params(k_par, setup.nominal, unc, setup.law)
     delayed = jax.random.bernoulli(k_delay, unc.delay_probability)
-    noise = None
+    noise = offset = None
     if unc.sensor_noise_counts > 0:
         q = setup.model.actuators.encoder_resolution
         shape = setup.reference[0].shape
         noise = unc.sensor_noise_counts * q * jax.random.normal(k_noise, shape,
                                                                 setup.nominal.dtype)
-    return UncertainPlant(setup_plant(setup, params), delayed, noise)
+    if unc.encoder_offset:
+        offset = sampled_offset(setup, key)
+    return UncertainPlant(setup_plant(setup, params), delayed, noise, offset)
+
+
+def sampled_offset(setup: MonteCarloSetup, key):
+    """The i-th study's encoder offset (2,) [rad] from its key: uniform within the
+    uncertainty's +-encoder_offset."""
+    return setup.uncertainty.encoder_offset * jax.random.uniform(
+        jax.random.fold_in(key, _OFFSET_STREAM), (2,), setup.nominal.dtype, -1.0, 1.0)
 
 
 def plant_structure(nominal: FiveBarParams, unc: Uncertainty) -> tuple:
@@ -307,12 +381,9 @@ def setup_plant(setup: "MonteCarloSetup", params: FiveBarParams):
     """The plant of one study's params: the structure (rigid or drive plant, latency) the
     setup fixed, the values from ``params`` (traced)."""
     compliant, latency, lag = setup.structure
-    if compliant or lag:
-        plant = DrivePlant(params, setup.integrator, setup.drive_substeps,
-                           setup.backlash_smoothing)
-    else:
-        plant = AnalyticPlant(params, setup.integrator, setup.substeps)
-    return LatencyPlant(plant, params.drive.latency) if latency else plant
+    # a study that samples the transmission keeps the drive plant for its rigid nominal too
+    return make_plant(params, setup.integrator, setup.substeps, setup.drive_substeps,
+                      setup.backlash_smoothing, latency=latency, current_loop=lag or compliant)
 
 
 def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
@@ -322,8 +393,13 @@ def rollout_metrics(setup: MonteCarloSetup, key) -> dict:
     plant = sampled_plant(setup, key)
     _, s = ro.rollout(plant, setup.model, setup.gains, setup.reference, setup.config,
                       record=False)
-    metrics = _metrics(setup, s, s.sse, s.max_error)
-    if has_drive(setup):  # (the fused path, for the ideal drive, has no encoder side of its own)
+    return _with_drive_metrics(setup, s, _metrics(setup, s, s.sse, s.max_error))
+
+
+def _with_drive_metrics(setup: MonteCarloSetup, s: ro.Summary, metrics: dict) -> dict:
+    """``metrics`` plus, for a study with drive effects, the RMS error of the true angle at
+    the encoder [rad] and the RMS tick-to-tick torque change (chatter) [N m]."""
+    if has_drive(setup):
         metrics["rms_error_encoder"] = jnp.sqrt(jnp.sum(s.sse_encoder, -1) / (2.0 * s.ticks))
         metrics["rms_dtau"] = jnp.sqrt(jnp.sum(s.sum_dtau2, -1) / (2.0 * (s.ticks - 1)))
     return metrics
@@ -356,10 +432,11 @@ def _metrics(setup: MonteCarloSetup, s: ro.Summary, sse, max_err) -> dict:
 
 
 def fused_applies(setup: MonteCarloSetup) -> bool:
-    """Whether ``fused_metrics`` can run the study: no encoder noise, no random delay and the
-    ideal drive (the fused kernel models none of them)."""
+    """Whether ``fused_metrics`` can run the study: no encoder noise and no random delay (the
+    fused kernel models neither); encoder offsets and drive effects it has (``setup_plant``'s
+    plant)."""
     unc = setup.uncertainty
-    return unc.sensor_noise_counts == 0 and unc.delay_probability == 0 and not has_drive(setup)
+    return unc.sensor_noise_counts == 0 and unc.delay_probability == 0
 
 
 def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
@@ -369,10 +446,25 @@ def fused_metrics(setup: MonteCarloSetup, keys) -> dict:
     from fivebar_jax.sim.fused import fused_summary_rollout
 
     plants = sample_plant_batch(jax.vmap(lambda k: _study_keys(k)[0])(keys), setup.nominal,
-                                setup.uncertainty)
+                                setup.uncertainty, setup.law)
+    offset = (jax.vmap(lambda k: sampled_offset(setup, k))(keys)
+              if setup.uncertainty.encoder_offset else None)
+    compliant, latency, lag = setup.structure
+    if compliant != plants.drive.compliant:  # the sampled batch's static field, as setup_plant's
+        raise ValueError("the sampled plants' transmission differs from the study's structure")
     s = fused_summary_rollout(plants, setup.model, setup.gains, setup.reference, setup.config,
-                              integrator=setup.integrator, substeps=setup.substeps)
-    return _metrics(setup, s, s.sse, s.max_error)
+                              integrator=setup.integrator, substeps=setup.substeps,
+                              drive_substeps=setup.drive_substeps,
+                              backlash_smoothing=setup.backlash_smoothing, latency=latency,
+                              current_loop=lag, encoder_offset=offset)
+    return _with_drive_metrics(setup, s, _metrics(setup, s, s.sse, s.max_error))
+
+
+def rollout_keys(seed, idx):
+    """The keys (B,) of rollouts ``idx`` (B,) of the study with ``seed``: fold_in(fold_in(
+    PRNGKey(0), seed), i), so rollout i's plant depends on (seed, i) only."""
+    key = jax.random.fold_in(jax.random.PRNGKey(0), jnp.asarray(seed, jnp.uint32))
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx, jnp.int32))
 
 
 @functools.lru_cache(maxsize=None)
@@ -392,8 +484,7 @@ def _sharded_runner(devices: tuple, batch_fn):
     replicated = NamedSharding(mesh, PartitionSpec())
 
     def run(setup, seed, idx):
-        key = jax.random.fold_in(jax.random.PRNGKey(0), seed)
-        return batch_fn(setup, jax.vmap(lambda i: jax.random.fold_in(key, i))(idx))
+        return batch_fn(setup, rollout_keys(seed, idx))
 
     # check_vma=False: the fused body's loop carry starts from per-device constants
     per_device = jax.shard_map(run, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(),
@@ -456,6 +547,48 @@ def error_traces(setup: MonteCarloSetup, key):
     return {"error": setup.reference[0] - trace.theta}
 
 
+def recorded_rollout(setup: MonteCarloSetup, key) -> dict:
+    """One sampled rollout in full (for the worst cases): per tick (T, 2) the true link angle
+    "theta" [rad], the encoder's reading "theta_measured" [rad], the true joint error "error"
+    [rad] (reference - theta) and the applied torque "tau" [N m]; and the plant drawn,
+    "params" (FiveBarParams) and "encoder_offset" (2,) [rad]."""
+    plant = sampled_plant(setup, key)
+    trace, _ = ro.rollout(plant, setup.model, setup.gains, setup.reference, setup.config)
+    offset = jnp.zeros(2, setup.nominal.dtype) if plant.offset is None else plant.offset
+    return {"theta": trace.theta, "theta_measured": trace.theta_measured,
+            "error": setup.reference[0] - trace.theta, "tau": trace.tau_applied,
+            "params": plant.params, "encoder_offset": offset}
+
+
+@functools.lru_cache(maxsize=None)
+def _recorded_batch():
+    return jax.jit(lambda setup, keys: jax.vmap(lambda k: recorded_rollout(setup, k))(keys))
+
+
+def worst_cases(setup: MonteCarloSetup, seed: int, samples: dict, spec, n_worst: int,
+                confidence: float = 0.95) -> tuple:
+    """(P(spec) dict, worst cases dict or None): ``requirements.evaluate`` of the samples and
+    the ``n_worst`` rollouts of smallest margin to ``spec`` (failed ones first) run again in
+    full (``recorded_rollout``, from the same keys: the same plants). The worst cases dict
+    has "index" (k,), "margin" (k,) (-inf: failed), the metrics of those rollouts, the
+    traces (k, T, 2) and the plants of ``recorded_rollout``, "t" (T,) [s] and "theta_ref"
+    (T, 2) [rad]."""
+    from fivebar_jax.studies import requirements
+
+    result, margin = requirements.evaluate(samples, spec, confidence)
+    if n_worst <= 0:
+        return result, None
+    order = np.argsort(margin, kind="stable")[:n_worst]
+    traces = _recorded_batch()(setup, rollout_keys(seed, order))
+    cases = {"index": order, "margin": margin[order],
+             "t": np.arange(setup.reference[0].shape[0]) * setup.config.dt,
+             "theta_ref": np.asarray(setup.reference[0]),
+             **{k: np.asarray(samples[k])[order] for k in ("rms_error", "max_error",
+                                                           "peak_torque", "failed")},
+             **jax.tree.map(np.asarray, traces)}
+    return result, cases
+
+
 def statistics(samples: dict) -> dict:
     """Percentiles (over rollouts that did not fail) and failure rates, JSON-ready."""
     ok = ~samples["failed"]
@@ -481,15 +614,23 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
                    uncertainty: Uncertainty | None = None, duration: float = 5.0,
                    period: float = 4.0, chunk_size: int | None = None, n_traces: int = 32,
                    devices=None, dtype=None, integrator: str = "rk4", substeps: int = 1,
-                   show_progress: bool = True) -> dict:
+                   show_progress: bool = True, law=None, spec=None, confidence: float = 0.95,
+                   n_worst: int = 3) -> dict:
     """N closed-loop rollouts of the CTC (``model_params``, ``gains``, ``config``) on plants
     drawn around ``plant_params``.
+
+    law: an ``identified.IdentifiedLaw`` (from the identification's estimate and covariance):
+    the plants' link inertia and friction are its draws (instead of the relative widths of
+    ``uncertainty``). spec: a ``requirements.Spec``: adds "spec" (P(meeting it) with its
+    ``confidence`` interval) and "worst_cases" (the ``n_worst`` rollouts of least margin,
+    recorded in full; see ``worst_cases``).
 
     reference: (theta, omega, alpha) (T, 2) each; default the paper's circle of ``period`` s
     over ``duration`` s at the controller's rate. dtype: e.g. jnp.float32 for accelerators.
     Returns {"settings", "statistics" (percentiles, failure rates), "samples" (numpy (n,)
     arrays per metric), "envelope" (t (T,), percentiles of |error| over the first n_traces
-    rollouts, (len(PERCENTILES), T, 2)), "timing"}.
+    rollouts, (len(PERCENTILES), T, 2)), "timing"} and, with a spec, "spec" and
+    "worst_cases".
     """
     from fivebar_jax.progress import progress  # (matplotlib: imported only when used)
 
@@ -506,9 +647,11 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
         cast = lambda x: jax.tree.map(lambda a: jnp.asarray(a, dtype), x)  # noqa: E731
         plant_params, model_params = plant_params.astype(dtype), model_params.astype(dtype)
         gains, reference = cast(gains), cast(tuple(reference))
+        law = None if law is None else law.astype(dtype)
     setup = MonteCarloSetup(nominal=plant_params, model=model_params, gains=gains,
                             reference=tuple(reference), config=config,
-                            uncertainty=uncertainty, integrator=integrator, substeps=substeps)
+                            uncertainty=uncertainty, integrator=integrator, substeps=substeps,
+                            law=law)
     devices = list(jax.devices()) if devices is None else list(devices)
     ticks = int(reference[0].shape[0])
     chunk_size = default_chunk_size(setup) if chunk_size is None else int(chunk_size)
@@ -528,6 +671,9 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
         env = np.percentile(np.abs(traces["error"]), PERCENTILES, axis=0)
         envelope = {"t": np.arange(ticks) * config.dt, "percentiles": list(PERCENTILES),
                     "abs_error": env, "n_traces": int(traces["error"].shape[0])}
+    spec_result = cases = None
+    if spec is not None:
+        spec_result, cases = worst_cases(setup, seed, samples, spec, n_worst, confidence)
     return {
         "settings": {"n": int(n), "seed": int(seed), "ticks": ticks, "rate_hz": config.rate_hz,
                      "duration_s": ticks * config.dt, "gains": ctl.Gains.to_dict(gains),
@@ -535,9 +681,12 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
                      "device_kind": devices[0].platform, "chunk_size": chunk_size,
                      "path": "fused" if fused_applies(setup) else "rollout",
                      "dtype": str(jnp.asarray(reference[0]).dtype),
-                     "controller": config.to_dict()},
+                     "controller": config.to_dict(),
+                     "inertia_and_friction": ("identified law" if law is not None
+                                              else "relative widths")},
         "statistics": statistics(samples),
         "samples": samples,
         "envelope": envelope,
         "timing": {"wall_s": wall, "steps_per_s": n * ticks / wall},
+        **({"spec": spec_result, "worst_cases": cases} if spec is not None else {}),
     }

@@ -146,15 +146,34 @@ void fb_controller_step(const fb_controller *ctl, fb_controller_state *s,
     step_d(ctl, s, ctl->dt, theta_m, &d, th_ref, w_ref, a_ref, out);
 }
 
-/* The monitors before a step; d receives the link directions of theta_m. */
+/* Whether a reference is usable after the one the last tick used, dt [s] later: finite,
+ * within max_velocity, no step larger than max_velocity allows (the pre-run check of
+ * fivebar-rt run, mid-run). */
+static int reference_usable(const fb_controller *ctl, double dt, const double th[2],
+                            const double w[2], const double a[2])
+{
+    const fb_monitor_state *m = &ctl->monitor;
+    const double tol = 1.0 + 1e-6; /* the rounding of a reference that is on the limit */
+    int j;
+    if (!finite2(th) || !finite2(w) || !finite2(a)) return 0;
+    for (j = 0; j < 2; ++j) {
+        if (!(fabs(w[j]) <= ctl->limits.max_velocity[j] * tol)) return 0;
+        if (m->have_ref && !(fabs(th[j] - m->ref_th[j])
+                             <= ctl->limits.max_velocity[j] * (dt > ctl->dt ? dt : ctl->dt) * tol))
+            return 0;
+    }
+    return 1;
+}
+
+/* The monitors before a step, the readings' first (a zero stop), then the reference's; d
+ * receives the link directions of theta_m. */
 static fb_fault check_before_step(const fb_controller *ctl, double dt, const double theta_m[2],
                                   const double th_ref[2], const double w_ref[2],
                                   const double a_ref[2], fb__directions_t *d)
 {
     double type1, type2;
     int j;
-    if (!finite2(theta_m) || !finite2(th_ref) || !finite2(w_ref) || !finite2(a_ref))
-        return FB_FAULT_NONFINITE;
+    if (!finite2(theta_m)) return FB_FAULT_NONFINITE;
     for (j = 0; j < 2; ++j) {
         double omega_raw = (theta_m[j] - ctl->state.theta_prev[j]) / dt;
         if (!(fabs(omega_raw) <= ctl->limits.max_velocity[j]))
@@ -165,6 +184,9 @@ static fb_fault check_before_step(const fb_controller *ctl, double dt, const dou
     /* NaN (an unassemblable reading) fails these comparisons too */
     if (!(type1 >= ctl->limits.singularity_margin) || !(type2 >= ctl->limits.singularity_margin))
         return FB_FAULT_SINGULARITY;
+    /* (the stop's own reference is checked where it is made) */
+    if (!ctl->monitor.stopping && !reference_usable(ctl, dt, th_ref, w_ref, a_ref))
+        return FB_FAULT_REFERENCE;
     return FB_FAULT_NONE;
 }
 
@@ -209,22 +231,79 @@ static void latch(fb_controller *ctl, fb_fault fault)
     ctl->fault_tick = ctl->tick;
 }
 
-static void begin_stop(fb_controller *ctl)
+static double max_rest_time(const fb_controller *ctl, const double w[2], double scale)
+{
+    double t = 0.0;
+    int j;
+    for (j = 0; j < 2; ++j) {
+        double tj = scale * fabs(w[j]) / ctl->limits.stop_deceleration[j];
+        if (tj > t) t = tj;
+    }
+    return t;
+}
+
+/* FB_STOP_JOINTS from the measured state now. */
+static void begin_joint_stop(fb_controller *ctl)
 {
     fb_monitor_state *m = &ctl->monitor;
-    if (m->stopping || m->stopped) return;
-    if (ctl->limits.stop_mode != FB_STOP_HOLD) {
-        m->stopped = 1;
-        return;
-    }
-    m->stopping = 1;
-    m->stop_tick = ctl->tick;
+    m->stop_kind = FB_STOP_JOINTS;
+    m->stop_origin = ctl->tick;
     m->stop_theta[0] = ctl->state.theta_prev[0];
     m->stop_theta[1] = ctl->state.theta_prev[1];
     m->stop_omega[0] = ctl->state.omega[0];
     m->stop_omega[1] = ctl->state.omega[1];
-    /* the integral of the tracking error that led here would push on: start the hold from 0 */
+    m->stop_rest = max_rest_time(ctl, m->stop_omega, 1.0);
+    /* the integral of the tracking error that led here would push on: start from 0 */
     ctl->state.int_e[0] = ctl->state.int_e[1] = 0.0;
+}
+
+/* The path time, speed and its rate tau [s] into FB_STOP_PATH (the smoothstep of fivebar.h). */
+static void path_time(const fb_monitor_state *m, double tau, double *s, double *sdot,
+                      double *sddot)
+{
+    double T = m->stop_duration, u = T > 0.0 ? tau / T : 1.0;
+    if (u > 1.0) u = 1.0;
+    if (u < 0.0) u = 0.0;
+    *s = m->stop_s0 + T * (u - u * u * u + 0.5 * u * u * u * u);
+    *sdot = 1.0 - 3.0 * u * u + 2.0 * u * u * u;
+    *sddot = T > 0.0 && u < 1.0 ? 6.0 * u * (u - 1.0) / T : 0.0;
+}
+
+/* FB_STOP_PATH's reference tau [s] after the fault; 0 where the path is not defined. */
+static int path_reference(const fb_controller *ctl, double tau, double th[2], double w[2],
+                          double a[2])
+{
+    double s, sdot, sddot, dth[2], ddth[2];
+    int j;
+    path_time(&ctl->monitor, tau, &s, &sdot, &sddot);
+    if (!ctl->path(ctl->path_ctx, s, th, dth, ddth)) return 0;
+    for (j = 0; j < 2; ++j) {
+        w[j] = dth[j] * sdot;
+        a[j] = ddth[j] * sdot * sdot + dth[j] * sddot;
+    }
+    return 1;
+}
+
+static void begin_stop(fb_controller *ctl, fb_fault fault)
+{
+    fb_monitor_state *m = &ctl->monitor;
+    if (m->stopping || m->stopped) return;
+    m->stopping = 1;
+    m->stop_tick = ctl->tick;
+    if (ctl->path && fault != FB_FAULT_REFERENCE && m->have_ref) {
+        double th[2], w[2], a[2];
+        m->stop_kind = FB_STOP_PATH;
+        /* tau = 0 at the last reference the robot was given: the stop's first reference is
+         * one tick further along the path, whether the fault came during a tick or before */
+        m->stop_origin = m->ref_tick;
+        m->stop_s0 = m->ref_time;
+        m->stop_duration = max_rest_time(ctl, m->ref_w, 1.5);
+        m->stop_rest = m->stop_duration;
+        /* the path must be defined up to where the stop comes to rest */
+        if (path_reference(ctl, m->stop_duration, th, w, a) && finite2(th) && finite2(a))
+            return;
+    }
+    begin_joint_stop(ctl);
 }
 
 void fb_controller_fault(fb_controller *ctl, fb_fault fault)
@@ -232,21 +311,37 @@ void fb_controller_fault(fb_controller *ctl, fb_fault fault)
     latch(ctl, fault);
     if (fault == FB_FAULT_NONE) return;
     if (FB_FAULT_CONTROLLED_STOP[fault] && !ctl->monitor.stopped)
-        begin_stop(ctl);
+        begin_stop(ctl, fault);
     else
         ctl->monitor.stopping = 0, ctl->monitor.stopped = 1;
 }
 
-void fb_controller_request_stop(fb_controller *ctl) { begin_stop(ctl); }
+void fb_controller_request_stop(fb_controller *ctl) { begin_stop(ctl, FB_FAULT_NONE); }
 
 int fb_controller_stopped(const fb_controller *ctl) { return ctl->monitor.stopped; }
 
 int fb_controller_stopping(const fb_controller *ctl) { return ctl->monitor.stopping; }
 
-/* The reference of the controlled stop, tau seconds after it began: per joint, constant
- * deceleration from the measured velocity to rest, then rest. */
-static void stop_reference(const fb_controller *ctl, double tau, double th[2], double w[2],
-                           double a[2])
+void fb_controller_set_path(fb_controller *ctl, fb_path_fn path, void *ctx)
+{
+    ctl->path = path;
+    ctl->path_ctx = ctx;
+}
+
+void fb_controller_set_reference_time(fb_controller *ctl, double t) { ctl->reference_time = t; }
+
+double fb_controller_longest_stop(const fb_controller *ctl)
+{
+    /* a path stop (1.5 r) that falls back to the joints (r), r the slowest joint from
+     * max_velocity, then the hold */
+    double r = max_rest_time(ctl, ctl->limits.max_velocity, 1.0);
+    return 2.5 * r + (ctl->limits.stop_mode == FB_STOP_HOLD ? ctl->limits.hold_time : 0.0);
+}
+
+/* FB_STOP_JOINTS' reference tau seconds after it began: per joint, constant deceleration
+ * from the measured velocity to rest, then rest. */
+static void joint_stop_reference(const fb_controller *ctl, double tau, double th[2],
+                                 double w[2], double a[2])
 {
     const fb_monitor_state *m = &ctl->monitor;
     int j;
@@ -261,11 +356,30 @@ static void stop_reference(const fb_controller *ctl, double tau, double th[2], d
     }
 }
 
+/* The stop's reference of this tick; a path reference that is not usable (not defined, not
+ * finite, too fast, a jump) turns the stop into FB_STOP_JOINTS from the measured state. */
+static void stop_reference(fb_controller *ctl, double dt, double th[2], double w[2], double a[2])
+{
+    fb_monitor_state *m = &ctl->monitor;
+    double tau = (double)(ctl->tick - m->stop_origin) * ctl->dt;
+    if (m->stop_kind == FB_STOP_PATH) {
+        if (path_reference(ctl, tau, th, w, a) && reference_usable(ctl, dt, th, w, a)) return;
+        begin_joint_stop(ctl);
+        tau = 0.0;
+    }
+    joint_stop_reference(ctl, tau, th, w, a);
+}
+
 void fb_controller_stop_reference(const fb_controller *ctl, double th[2], double w[2],
                                   double a[2])
 {
-    long ticks = ctl->tick - 1 - ctl->monitor.stop_tick;
-    stop_reference(ctl, (double)(ticks > 0 ? ticks : 0) * ctl->dt, th, w, a);
+    const fb_monitor_state *m = &ctl->monitor;
+    int j;
+    for (j = 0; j < 2; ++j) {
+        th[j] = m->ref_th[j];
+        w[j] = m->ref_w[j];
+        a[j] = m->ref_a[j];
+    }
 }
 
 fb_fault fb_controller_tick_dt(fb_controller *ctl, double dt_read, const double theta_reading[2],
@@ -280,13 +394,16 @@ fb_fault fb_controller_tick_dt(fb_controller *ctl, double dt_read, const double 
     fb_fault found = FB_FAULT_NONE;
     fb__directions_t d;
 
-    if (m->stopping && (double)(ctl->tick - m->stop_tick) * ctl->dt >= ctl->limits.hold_time) {
+    /* at rest: hold for hold_time (stop_mode hold), or zero torque */
+    if (m->stopping
+        && (double)(ctl->tick - m->stop_origin) * ctl->dt
+               >= m->stop_rest + (ctl->limits.stop_mode == FB_STOP_HOLD ? ctl->limits.hold_time
+                                                                        : 0.0)) {
         m->stopping = 0;
         m->stopped = 1;
     }
     if (m->stopping) {
-        stop_reference(ctl, (double)(ctl->tick - m->stop_tick) * ctl->dt, stop_th, stop_w,
-                       stop_a);
+        stop_reference(ctl, dt, stop_th, stop_w, stop_a);
         th_ref = stop_th, w_ref = stop_w, a_ref = stop_a;
     }
     if (!m->stopped) {
@@ -303,7 +420,18 @@ fb_fault fb_controller_tick_dt(fb_controller *ctl, double dt_read, const double 
         if (!finite2(out->tau_cmd) || !finite2(out->omega) || !finite2(out->int_e)) {
             found = FB_FAULT_NONFINITE;
         } else {
+            int j;
             ctl->state = next;
+            /* the reference this tick used: the next one is checked against it, and a stop
+             * starts from it */
+            for (j = 0; j < 2; ++j) {
+                m->ref_th[j] = th_ref[j];
+                m->ref_w[j] = w_ref[j];
+                m->ref_a[j] = a_ref[j];
+            }
+            m->ref_time = ctl->reference_time;
+            m->ref_tick = ctl->tick;
+            m->have_ref = 1;
             found = check_after_step(ctl, th_ref, out);
             /* while stopping only what makes the hold unsafe ends it: a robot that does not
              * move under full torque, or saturation beyond the limit */

@@ -42,7 +42,8 @@ static const char *USAGE =
     "  reference  the circle reference the run command tracks, as CSV\n"
     "  check      validate a gain file (--gains [--robot ROBOT.toml]), a plant file (--plant)\n"
     "             or a robot configuration (--robot); exit status = the fb_status code\n"
-    "  stability  CSV kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks on stdin -> stable (0/1)\n"
+    "  stability  CSV kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks,latency,\n"
+    "             current_time_constant on stdin -> stable (0/1)\n"
     "             per row: the gain file's sampled-data rule\n"
     "run options:\n"
     "  --backend sim|epos2     simulated robot (default) or the EPOS2 stub\n"
@@ -470,23 +471,29 @@ done:
     return rc;
 }
 
-/* The sampled-data rule on rows of gains and settings (parity with
- * fivebar_jax.control.stability). */
+/* The sampled-data rule on rows of gains, settings and drive (parity with
+ * fivebar_jax.control.stability.joints_stable_with_drive; latency [s] at most one period,
+ * current_time_constant [s]; both 0: the drive-free rule). */
 static int cmd_stability(void)
 {
-    static const char *IN = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks";
+    static const char *IN =
+        "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks,latency,current_time_constant";
     char *line = NULL;
     size_t cap = 0;
     long lineno = 0;
-    double x[6];
+    double x[8];
     int rc, r;
     if ((rc = read_header(stdin, IN, &line, &cap, &lineno))) goto done;
     printf("stable\n");
-    while ((r = read_row(stdin, x, 6, &line, &cap, &lineno)) == 1) {
+    while ((r = read_row(stdin, x, 8, &line, &cap, &lineno)) == 1) {
         double dt = 1.0 / x[3];
         double a = x[4] > 0.0 ? exp(-2.0 * FB_PI * x[4] * dt) : 0.0;
-        printf("%d\n", fb_joint_sampled_data_stable(x[0], x[1], x[2], dt, a, (int)x[5],
-                                                   exp(-FB_SAMPLED_DATA_MIN_DECAY_RATE * dt)));
+        int stable = x[6] == 0.0 && x[7] == 0.0
+                         ? fb_joint_sampled_data_stable(x[0], x[1], x[2], dt, a, (int)x[5],
+                                                        exp(-FB_SAMPLED_DATA_MIN_DECAY_RATE * dt))
+                         : fb_joint_drive_stable(x[0], x[1], x[2], dt, a, (int)x[5], x[6] / dt,
+                                                 x[7], FB_SAMPLED_DATA_MIN_DECAY_RATE);
+        printf("%d\n", stable);
     }
     rc = r < 0 ? EXIT_USAGE : 0;
 done:
@@ -541,6 +548,7 @@ typedef struct {
     fb_circle circle;
     const double *table; /* rows x 6: th2, th5, w2, w5, a2, a5 */
     long rows;
+    double rate_hz;      /* of the table's rows */
 } reference_source;
 
 static int reference_at(void *ctx, long k, double t, double th[2], double w[2], double a[2])
@@ -695,12 +703,17 @@ static int write_stats_json(atomic_file *a, const options *o, const fb_gain_file
     fprintf(f, "  \"fault\": \"%s\",\n  \"fault_tick\": %ld,\n", fb_fault_name(s->fault),
             s->fault_tick);
     fprintf(f, "  \"interrupted\": %s,\n  \"stop_mode\": \"%s\",\n  \"stop_tick\": %ld,\n"
-               "  \"stopped_tick\": %ld,\n", s->interrupted ? "true" : "false",
+               "  \"stop_kind\": \"%s\",\n  \"stopped_tick\": %ld,\n",
+            s->interrupted ? "true" : "false",
             gf->limits.stop_mode == FB_STOP_HOLD ? "hold" : "zero", s->stop_tick,
+            s->stop_kind == FB_STOP_PATH ? "path" : s->stop_kind == FB_STOP_JOINTS ? "joints"
+                                                                                  : "none",
             s->stopped_tick);
-    fprintf(f, "  \"tracking\": {\"max_error_rad\": ");
+    /* on the encoder reading the controller sees (theta_ref - theta_m), never the true link
+     * angle that fivebar tune / simulate / montecarlo report as rms_error / max_error */
+    fprintf(f, "  \"tracking\": {\"max_error_encoder_reading_rad\": ");
     json_pair(f, s->max_error);
-    fprintf(f, ", \"rms_error_rad\": ");
+    fprintf(f, ", \"rms_error_encoder_reading_rad\": ");
     json_pair(f, rms);
     fprintf(f, ", \"saturated_ticks\": ");
     json_pair(f, sat);
@@ -799,6 +812,53 @@ static int injected_reference_at(void *ctx, long k, double t, double th[2], doub
     injected_reference *r = (injected_reference *)ctx;
     if (!reference_at(r->inner, k, t, th, w, a)) return 0;
     if (r->jump_at >= 0 && k >= r->jump_at) th[0] += r->jump;
+    return 1;
+}
+
+/* The reference's path at path time s (fb_path_fn): the circle at t = s; a table by cubic
+ * Hermite interpolation of its angles and rates between the rows around s (accelerations
+ * linear), defined from its first row to its last. */
+static int reference_path(void *ctx, double s, double th[2], double w[2], double a[2])
+{
+    reference_source *r = (reference_source *)ctx;
+    if (!(s >= 0.0)) return 0;
+    if (r->table) {
+        double x = s * r->rate_hz, u, h00, h10, h01, h11, d00, d10, d01, d11;
+        long i = (long)floor(x);
+        const double *p, *q;
+        int j;
+        if (i >= r->rows - 1) {
+            if (i > r->rows - 1 || x > (double)i) return 0;
+            i = r->rows - 2; /* s on the last row */
+        }
+        p = r->table + 6 * i;
+        q = p + 6;
+        u = x - (double)i;
+        h00 = (1.0 + 2.0 * u) * (1.0 - u) * (1.0 - u);
+        h10 = u * (1.0 - u) * (1.0 - u);
+        h01 = u * u * (3.0 - 2.0 * u);
+        h11 = u * u * (u - 1.0);
+        d00 = 6.0 * u * (u - 1.0);
+        d10 = (1.0 - u) * (1.0 - 3.0 * u);
+        d01 = -d00;
+        d11 = u * (3.0 * u - 2.0);
+        for (j = 0; j < 2; ++j) {
+            double dt = 1.0 / r->rate_hz;
+            th[j] = h00 * p[j] + h10 * dt * p[2 + j] + h01 * q[j] + h11 * dt * q[2 + j];
+            w[j] = (d00 * p[j] + d01 * q[j]) / dt + d10 * p[2 + j] + d11 * q[2 + j];
+            a[j] = (1.0 - u) * p[4 + j] + u * q[4 + j];
+        }
+        return 1;
+    }
+    fb_circle_reference(r->model, &r->circle, s, th, w, a);
+    return 1;
+}
+
+static int injected_reference_path(void *ctx, double s, double th[2], double w[2], double a[2])
+{
+    injected_reference *r = (injected_reference *)ctx;
+    if (!reference_path(r->inner, s, th, w, a)) return 0;
+    if (r->jump_at >= 0 && s * r->inner->rate_hz >= (double)r->jump_at - 1e-9) th[0] += r->jump;
     return 1;
 }
 
@@ -903,6 +963,7 @@ static int cmd_run(const options *o)
     memset(&ref, 0, sizeof ref);
     ref.model = &gf.model;
     ref.circle = o->circle;
+    ref.rate_hz = gf.controller.rate_hz;
     if (strcmp(o->reference, "circle") != 0) {
         if ((rc = load_reference_table(o->reference, gf.controller.rate_hz, &table, &rows)))
             return rc;
@@ -920,7 +981,8 @@ static int cmd_run(const options *o)
         goto done;
     }
     /* the log holds the run plus the longest controlled stop */
-    capacity = ticks + (long)ceil(gf.limits.hold_time * gf.controller.rate_hz) + 2;
+    fb_controller_setup(&ctl, &gf);
+    capacity = ticks + (long)ceil(fb_controller_longest_stop(&ctl) * gf.controller.rate_hz) + 4;
 
     plant_model = gf.model;
     if (o->plant) {
@@ -990,6 +1052,7 @@ static int cmd_run(const options *o)
     inj.inner = &ref;
     inj.jump_at = o->reference_jump_at;
     inj.jump = o->reference_jump;
+    fb_controller_set_path(&ctl, injected_reference_path, &inj);
     memset(&cfg, 0, sizeof cfg);
     cfg.ticks = ticks;
     cfg.log_capacity = capacity;
@@ -1029,7 +1092,8 @@ static int cmd_run(const options *o)
     printf("fivebar-rt: %ld of %ld ticks at %g Hz on %s (%s%s)\n", stats.ticks_run, ticks,
            gf.controller.rate_hz, hw.name, o->fast ? "fast, no sleeping" : "real time",
            o->fast ? "" : (stats.sched_fifo ? ", SCHED_FIFO" : ", normal scheduling"));
-    printf("tracking: max |theta_ref - theta| = %.3g, %.3g rad; rms %.3g, %.3g rad; "
+    printf("tracking (encoder reading): max |theta_ref - theta_m| = %.3g, %.3g rad; "
+           "rms %.3g, %.3g rad; "
            "max |tau| = %.3g, %.3g N m\n",
            stats.max_error[0], stats.max_error[1],
            stats.ticks_run ? sqrt(stats.sse[0] / (double)stats.ticks_run) : 0.0,
@@ -1046,10 +1110,12 @@ static int cmd_run(const options *o)
            fb_stats_tick_percentile(&stats, 0.5) / 1e3, (double)stats.tick_max / 1e3);
     if (out.stats_path[0]) printf("statistics: %s\n", out.stats_path);
     if (stats.fault != FB_FAULT_NONE) {
-        fprintf(stderr, "fivebar-rt: fault at tick %ld: %s (%s stop; zero torque from tick "
-                "%ld, fault latched)\n", stats.fault_tick, fb_fault_name(stats.fault),
-                FB_FAULT_CONTROLLED_STOP[stats.fault] && gf.limits.stop_mode == FB_STOP_HOLD
-                    ? "controlled" : "zero-torque", stats.stopped_tick);
+        fprintf(stderr, "fivebar-rt: fault at tick %ld: %s (%s; zero torque from tick %ld, "
+                "fault latched)\n", stats.fault_tick, fb_fault_name(stats.fault),
+                !FB_FAULT_CONTROLLED_STOP[stats.fault] ? "zero-torque stop"
+                : stats.stop_kind == FB_STOP_PATH      ? "controlled stop along the path"
+                                                       : "controlled stop per joint",
+                stats.stopped_tick);
         rc = EXIT_FAULT;
     } else if (stats.interrupted) {
         fprintf(stderr, "fivebar-rt: interrupted at tick %ld: controlled stop, zero torque "

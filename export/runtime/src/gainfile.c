@@ -477,10 +477,17 @@ static fb_status parse(const fb_file_format *fmt, const char *text, size_t lengt
 
     if (!have_schema)
         return fail(err, FB_ERR_SCHEMA, 0, "no schema = \"%s\" (empty file?)", fmt->schema);
-    for (i = 0; i < fmt->n_keys; ++i)
-        if (!seen_key[i])
-            return fail(err, FB_ERR_MISSING_KEY, 0, "%s.%s", fmt->keys[i].section,
-                        fmt->keys[i].key);
+    for (i = 0; i < fmt->n_keys; ++i) {
+        const fb_key_spec *k = &fmt->keys[i];
+        if (seen_key[i]) continue;
+        if (!k->optional)
+            return fail(err, FB_ERR_MISSING_KEY, 0, "%s.%s", k->section, k->key);
+        { /* an absent optional key reads as its default (float keys only) */
+            int j;
+            for (j = 0; j < (k->count ? k->count : 1); ++j)
+                ((double *)(void *)(base + k->offset))[j] = k->default_value[j];
+        }
+    }
     if (checksum_section < 0 || !seen_section[checksum_section] || !have_sha)
         return fail(err, FB_ERR_CHECKSUM, 0, "no [checksum] sha256 at the end of the file");
     {
@@ -645,15 +652,15 @@ static void poly_add(double *acc, int *nacc, const double *b, int nb, double sca
     for (i = 0; i < nb; ++i) acc[i] += scale * b[i];
 }
 
-/* Largest |root| of the polynomial c (highest power first, n_coeffs <= POLY_MAX * 2) by the
- * Aberth-Ehrlich iteration. Not the Schur-Cohn recursion: its reflection coefficients lose
- * the digits that decide roots within 1e-5 of the unit circle, where a high control rate puts
- * the slow poles; the roots themselves are determined to ~1e-10 there. */
-static double max_root_modulus(const double *c_in, int n_coeffs)
+/* The roots z[0 .. n-1] of the polynomial c (highest power first, n_coeffs <= POLY_MAX * 2)
+ * by the Aberth-Ehrlich iteration; returns n (roots at 0 left out), -1 when the iteration
+ * diverges. Not the Schur-Cohn recursion: its reflection coefficients lose the digits that
+ * decide roots within 1e-5 of the unit circle, where a high control rate puts the slow poles;
+ * the roots themselves are determined to ~1e-10 there. */
+static int poly_roots(const double *c_in, int n_coeffs, double complex *z)
 {
     double c[POLY_MAX * 2];
-    double complex z[POLY_MAX * 2];
-    double bound = 0.0, rho = 0.0;
+    double bound = 0.0;
     int n = n_coeffs - 1, i, k, iter;
     while (n > 0 && c_in[0] == 0.0) { /* a vanishing leading coefficient: lower degree */
         c_in++;
@@ -661,7 +668,7 @@ static double max_root_modulus(const double *c_in, int n_coeffs)
     }
     for (i = 0; i <= n; ++i) c[i] = c_in[i] / c_in[0];
     while (n > 0 && c[n] == 0.0) n--; /* roots at 0 */
-    if (n == 0) return 0.0;
+    if (n == 0) return 0;
     for (i = 1; i <= n; ++i) /* Cauchy: every root within 1 + max |c_i| */
         if (fabs(c[i]) > bound) bound = fabs(c[i]);
     for (k = 0; k < n; ++k)
@@ -679,12 +686,22 @@ static double max_root_modulus(const double *c_in, int n_coeffs)
                 if (i != k) sum += 1.0 / (z[k] - z[i]);
             ratio = p / dp;
             step = ratio / (1.0 - ratio * sum);
-            if (!isfinite(creal(step)) || !isfinite(cimag(step))) return INFINITY;
+            if (!isfinite(creal(step)) || !isfinite(cimag(step))) return -1;
             z[k] -= step;
             if (cabs(step) > worst * (1.0 + cabs(z[k]))) worst = cabs(step) / (1.0 + cabs(z[k]));
         }
         if (worst < 1e-17) break;
     }
+    return n;
+}
+
+/* Largest |root| of the polynomial c (highest power first); inf when the iteration diverges. */
+static double max_root_modulus(const double *c, int n_coeffs)
+{
+    double complex z[POLY_MAX * 2];
+    double rho = 0.0;
+    int n = poly_roots(c, n_coeffs, z), k;
+    if (n < 0) return INFINITY;
     for (k = 0; k < n; ++k)
         if (cabs(z[k]) > rho) rho = cabs(z[k]);
     return rho;
@@ -724,22 +741,123 @@ int fb_joint_sampled_data_stable(double kp, double kv, double ki, double dt, dou
     return max_root_modulus(hi_first, nl) <= radius;
 }
 
+/* stability._step_through_lag: T^2 phi3(h/T) = h^2/2 - T h + T^2 (1 - e^{-h/T}), the double
+ * integrator's response to a unit step through the current loop (T = 0: h^2/2) */
+static double step_through_lag(double h, double tc)
+{
+    double x;
+    if (tc <= 0.0) return 0.5 * h * h;
+    x = h / tc;
+    if (x < 0.5) { /* phi3(x) = x^3/3! - x^4/4! + ...: the closed form cancels here */
+        double term = x * x * x / 6.0, total = 0.0;
+        int k = 3;
+        while (fabs(term) > 1e-18 * fabs(total) || k < 6) {
+            total += term;
+            k++;
+            term *= -x / k;
+        }
+        return tc * tc * total;
+    }
+    return 0.5 * h * h - tc * h - tc * tc * expm1(-x);
+}
+
+int fb_joint_drive_stable(double kp, double kv, double ki, double dt, double filter_a,
+                          int delay_ticks, double latency_fraction, double current_time_constant,
+                          double min_decay_rate)
+{
+    /* stability.drive_characteristic_polynomial, in w = z - 1 (lowest power first here):
+     * dt z^(d+1) w^P (z-p)(z-a) + N(z) Fb(z), P = 3 (2 with ki = 0, Fb divided by w), and
+     * N = (z-p) [dt^2 (1 + w/2) + dt (delta - T) w] + X (1-p) w^2 + T^2 phi3 w^3 */
+    const double a = filter_a, tc = current_time_constant;
+    const double f = latency_fraction < 0.0 ? 0.0 : (latency_fraction > 1.0 ? 1.0 : latency_fraction);
+    const double delta = (1.0 - f) * dt;
+    const double one_minus_p = tc > 0.0 ? -expm1(-dt / tc) : 1.0;
+    const double x = 0.5 * delta * delta - tc * delta + tc * tc;
+    const double w[2] = {0.0, 1.0}, z[2] = {1.0, 1.0}, zma[2] = {1.0 - a, 1.0};
+    const double zmp[2] = {one_minus_p, 1.0};
+    double inner[2], num[POLY_MAX * 2], lhs[POLY_MAX * 2] = {dt}, fb[POLY_MAX * 2] = {0.0};
+    double t[POLY_MAX * 2], hi_first[POLY_MAX * 2], t2phi3, worst = -INFINITY;
+    double complex roots[POLY_MAX * 2];
+    int nn, nl = 1, nf = 0, nt, i, n;
+    if (delay_ticks < 0 || delay_ticks > 1) return 0; /* the layout allows 0 or 1 */
+    t2phi3 = step_through_lag(delta, tc);
+    inner[0] = dt * dt;
+    inner[1] = 0.5 * dt * dt + dt * (delta - tc);
+    poly_mul(zmp, 2, inner, 2, num, &nn);
+    {
+        const double rest[4] = {0.0, 0.0, x * one_minus_p, t2phi3};
+        poly_add(num, &nn, rest, 4, 1.0);
+    }
+    poly_mul(lhs, nl, z, 2, lhs, &nl);
+    if (delay_ticks == 1) poly_mul(lhs, nl, z, 2, lhs, &nl);
+    poly_mul(lhs, nl, w, 2, lhs, &nl);
+    poly_mul(lhs, nl, w, 2, lhs, &nl);
+    if (ki > 0.0) poly_mul(lhs, nl, w, 2, lhs, &nl);
+    poly_mul(lhs, nl, zmp, 2, lhs, &nl);
+    poly_mul(lhs, nl, zma, 2, lhs, &nl);
+    if (ki > 0.0) {
+        poly_mul(zma, 2, w, 2, t, &nt);
+        poly_add(fb, &nf, t, nt, kp * dt);
+        poly_mul(w, 2, w, 2, t, &nt);
+        poly_add(fb, &nf, t, nt, kv * (1.0 - a));
+        poly_mul(z, 2, zma, 2, t, &nt);
+        poly_add(fb, &nf, t, nt, ki * dt * dt);
+    } else {
+        poly_add(fb, &nf, zma, 2, kp * dt);
+        poly_add(fb, &nf, w, 2, kv * (1.0 - a));
+    }
+    poly_mul(num, nn, fb, nf, t, &nt);
+    poly_add(lhs, &nl, t, nt, 1.0);
+    for (i = 0; i < nl; ++i) {
+        if (!isfinite(lhs[i])) return 0;
+        hi_first[i] = lhs[nl - 1 - i];
+    }
+    if (hi_first[nl - 1] == 0.0) return 0; /* a pole at z = 1 */
+    n = poly_roots(hi_first, nl, roots);
+    if (n < 0) return 0;
+    /* |z|^2 - 1 = 2 Re w + |w|^2 against radius^2 - 1 (stability.drive_decay_margin) */
+    for (i = 0; i < n; ++i) {
+        double m = 2.0 * creal(roots[i]) + creal(roots[i]) * creal(roots[i])
+                   + cimag(roots[i]) * cimag(roots[i]);
+        if (m > worst) worst = m;
+    }
+    return worst - expm1(-2.0 * min_decay_rate * dt) <= 0.0;
+}
+
+static fb_status rule_drive_latency(const fb_gain_file *gf, fb_error *err)
+{
+    if (gf->drive.latency * gf->controller.rate_hz > 1.0)
+        return fail(err, FB_ERR_INVALID_VALUE, 0,
+                    "drive.latency = %g s is more than one period at %g Hz (whole ticks are "
+                    "controller.delay_ticks)", gf->drive.latency, gf->controller.rate_hz);
+    return FB_OK;
+}
+
 static fb_status rule_sampled_data_stability(const fb_gain_file *gf, fb_error *err)
 {
     const fb_config *c = &gf->controller;
+    const fb_drive *d = &gf->drive;
     double dt = 1.0 / c->rate_hz;
     /* ControllerConfig.filter_coefficient and stability.max_spectral_radius */
     double a = c->velocity_cutoff_hz > 0.0 ? exp(-2.0 * FB_PI * c->velocity_cutoff_hz * dt) : 0.0;
     double radius = exp(-FB_SAMPLED_DATA_MIN_DECAY_RATE * dt);
     int j;
-    for (j = 0; j < 2; ++j)
-        if (!fb_joint_sampled_data_stable(gf->gains.kp[j], gf->gains.kv[j], gf->gains.ki[j], dt,
-                                          a, c->delay_ticks, radius))
+    for (j = 0; j < 2; ++j) {
+        const double kp = gf->gains.kp[j], kv = gf->gains.kv[j], ki = gf->gains.ki[j];
+        /* stability.joints_stable_with_drive: a joint without latency or current-loop lag is
+         * the drive-free rule, to the bit */
+        int stable = d->latency == 0.0 && d->current_time_constant[j] == 0.0
+                         ? fb_joint_sampled_data_stable(kp, kv, ki, dt, a, c->delay_ticks, radius)
+                         : fb_joint_drive_stable(kp, kv, ki, dt, a, c->delay_ticks,
+                                                 d->latency / dt, d->current_time_constant[j],
+                                                 FB_SAMPLED_DATA_MIN_DECAY_RATE);
+        if (!stable)
             return fail(err, FB_ERR_SAMPLED_DATA_UNSTABLE, 0,
                         "joint %d: kp %g, kv %g, ki %g unstable at %g Hz (delay %d, cut-off %g "
-                        "Hz): a discrete pole beyond %.9f", j == 0 ? 2 : 5, gf->gains.kp[j],
-                        gf->gains.kv[j], gf->gains.ki[j], c->rate_hz, c->delay_ticks,
-                        c->velocity_cutoff_hz, radius);
+                        "Hz, latency %g s, current loop %g s): a discrete pole beyond %.9f",
+                        j == 0 ? 2 : 5, kp, kv, ki, c->rate_hz, c->delay_ticks,
+                        c->velocity_cutoff_hz, d->latency, d->current_time_constant[j], radius);
+    }
     return FB_OK;
 }
 
@@ -810,6 +928,7 @@ static fb_status run_rules(const fb_file_format *fmt, const rule_input *in, fb_e
                           "controller.rate_hz = %g Hz but the gains were tuned for %g Hz",
                           in->gf->controller.rate_hz, in->gf->controller.tuned_rate_hz);
             break;
+        case FB_RULE_DRIVE_LATENCY: st = rule_drive_latency(in->gf, err); break;
         case FB_RULE_SAMPLED_DATA_STABILITY: st = rule_sampled_data_stability(in->gf, err); break;
         case FB_RULE_MODEL_HASH: st = rule_model_hash(in->gf, err); break;
         case FB_RULE_COUNT_: break;

@@ -198,6 +198,7 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
             last_read = read_at;
             if (!stopping && !reference(reference_ctx, k, t, th_ref, w_ref, a_ref)) break;
             /* (while stopping the controller follows its own stop reference) */
+            fb_controller_set_reference_time(ctl, t);
             fault = fb_controller_tick_dt(ctl, dt_read, theta, st == FB_HW_OK, th_ref, w_ref,
                                           a_ref, &out);
         }
@@ -239,6 +240,7 @@ void fb_loop_run(const fb_loop_config *cfg, fb_controller *ctl, fb_hw *hw,
             s->fault_tick = ctl->fault_tick;
         }
         if (ctl->monitor.stop_tick >= 0) s->stop_tick = ctl->monitor.stop_tick;
+        s->stop_kind = ctl->monitor.stop_kind;
         if (fb_controller_stopped(ctl)) {
             s->stopped_tick = row;
             break;

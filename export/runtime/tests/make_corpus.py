@@ -222,20 +222,29 @@ RANGE_EXCEPTIONS = {
 }
 # Bounds that are valid in the range rule but break a later one: no on-bound case.
 NO_BOUND_CASE = {("gains",), ("controller",), ("actuators", "torque_limit", "hi"),
-                 ("limits", "max_velocity", "hi"), ("model", "lengths", "hi")}
+                 ("limits", "max_velocity", "hi"), ("model", "lengths", "hi"),
+                 ("drive", "latency", "hi")}  # 10 ms: more than a period at 1 kHz
 
 
 def table_cases(file_layout, sections, prefix: str) -> list[tuple[str, str, str]]:
-    """One case per key and defect of the table: missing, wrong type, NaN, below and above its
-    range, on its bounds."""
+    """One case per key and defect of the table: missing (valid for a key with a default),
+    wrong type, NaN, below and above its range, on its bounds. A section ``sections`` lacks
+    (all its keys optional) is added at its defaults for its own keys' cases."""
+    from fivebar_jax.export import gainfile as gfm
+
     schema = file_layout.schema
     cases = []
+    full = gfm.with_defaults(sections, file_layout)
+    given = sections
     for section, key in file_layout.keys():
         sec, name = section.name, key.name
+        sections = given if sec in given else {**given, sec: full[sec]}
         stem = f"{prefix}{sec}.{name}"
         text = render(schema, sections)
         line = line_of_section(text, sec, name)
-        cases.append((f"{stem}.missing.toml", "FB_ERR_MISSING_KEY", sub(text, line + "\n", "")))
+        cases.append((f"{stem}.missing.toml",
+                      "FB_OK" if key.default is not None else "FB_ERR_MISSING_KEY",
+                      sub(text, line + "\n", "")))
         wrong = {"f": '"1.0"', "i": "1.5", "b": "1", "s": "1.0"}[key.kind]
         if key.count:
             wrong = "[1.0]" if key.kind in "fi" else wrong
@@ -280,6 +289,8 @@ def rule_cases(g: dict) -> list[tuple[str, str, str]]:
     act = lambda **kw: {**g, "actuators": {**g["actuators"], **kw}}  # noqa: E731
     lim = lambda **kw: {**g, "limits": {**g["limits"], **kw}}  # noqa: E731
     robot = lambda **kw: {**g, "robot": {**g["robot"], **kw}}  # noqa: E731
+    drive = lambda latency, tc: {**g, "drive": {"latency": latency,  # noqa: E731
+                                                "current_time_constant": tc}}
     return [(f"rule.{name}", code, render(schema, sections, rehash=rehash))
             for name, code, sections, rehash in [
         ("zero_kp.toml", "FB_ERR_NONPOSITIVE_GAIN", gains([0.0, 100.0], [500.0] * 2, [10.0] * 2),
@@ -326,6 +337,20 @@ def rule_cases(g: dict) -> list[tuple[str, str, str]]:
         ("sampled_data_unstable_with_delay.toml", "FB_ERR_SAMPLED_DATA_UNSTABLE",
          {**ctl(delay_ticks=1), "gains": {"kp": [100.0] * 2, "kv": [1200.0, 500.0],
                                           "ki": [10.0] * 2}}, False),
+        # issue 18/19: the drive in the sampled-data rule. kv 1000 is stable at 1 kHz without
+        # latency, unstable with 0.9 of a tick of it
+        ("sampled_data_stable_without_latency.toml", "FB_OK",
+         gains([100.0] * 2, [1000.0, 500.0], [10.0] * 2), True),
+        ("sampled_data_unstable_with_latency.toml", "FB_ERR_SAMPLED_DATA_UNSTABLE",
+         {**drive(0.0009, [0.0, 0.0]), "gains": {"kp": [100.0] * 2, "kv": [1000.0, 500.0],
+                                                 "ki": [10.0] * 2}}, False),
+        ("valid_drive.toml", "FB_OK", drive(0.0002, [0.0005, 0.0003]), False),
+        ("drive_latency_beyond_period.toml", "FB_ERR_INVALID_VALUE", drive(0.0015, [0.0, 0.0]),
+         False),
+        ("drive_latency_beyond_period_at_100hz.toml", "FB_OK",
+         {**drive(0.0015, [0.0, 0.0]), "controller": {**g["controller"], "rate_hz": 100.0,
+                                                      "tuned_rate_hz": 100.0},
+          "gains": {"kp": [100.0] * 2, "kv": [20.0] * 2, "ki": [10.0] * 2}}, False),
         ("pd_gains.toml", "FB_OK", gains([400.0] * 2, [40.0] * 2, [0.0] * 2), True),
         ("filtered_velocity.toml", "FB_OK", ctl(velocity_cutoff_hz=100.0), True),
         ("model_hash_stale.toml", "FB_ERR_MODEL_HASH",

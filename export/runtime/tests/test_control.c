@@ -1,9 +1,26 @@
 /* The controller tick: quantisation, velocity estimate, integral clamp and anti-windup,
  * saturation, delay, and the safe state (zero torque, latched) on NaN, a lost encoder, over-speed
- * and a near-singular configuration. */
+ * and a near-singular configuration, and the controlled stop along the reference's path. */
 #include <string.h>
 
 #include "check.h"
+
+/* A straight path in joint space at constant rate: theta0 + rate s. */
+typedef struct {
+    double theta0[2], rate[2];
+} line_path;
+
+static int line_at(void *ctx, double s, double th[2], double w[2], double a[2])
+{
+    const line_path *p = (const line_path *)ctx;
+    int j;
+    for (j = 0; j < 2; ++j) {
+        th[j] = p->theta0[j] + p->rate[j] * s;
+        w[j] = p->rate[j];
+        a[j] = 0.0;
+    }
+    return 1;
+}
 
 static fb_controller make(const fb_gain_file *gf, double cutoff, int delay)
 {
@@ -133,8 +150,21 @@ int main(int argc, char **argv)
         fb_controller_init(&c, th);
         {
             double nan_ref[2] = {NAN, 0};
+            f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+            CHECK(f == FB_FAULT_NONE, "a good reference first");
             f = fb_controller_tick(&c, th, 1, nan_ref, zero, zero, &out);
-            CHECK(f == FB_FAULT_NONFINITE, "NaN reference");
+            CHECK(f == FB_FAULT_REFERENCE && fb_controller_stopping(&c)
+                      && c.monitor.stop_kind == FB_STOP_JOINTS,
+                  "NaN reference: %s, a controlled stop per joint (the path cannot be trusted)",
+                  fb_fault_name(f));
+        }
+
+        fb_controller_init(&c, th);
+        {
+            double far[2] = {ref[0] + 0.02, ref[1]}; /* 20 rad/s of reference at 1 kHz */
+            f = fb_controller_tick(&c, th, 1, ref, zero, zero, &out);
+            f = fb_controller_tick(&c, th, 1, far, zero, zero, &out);
+            CHECK(f == FB_FAULT_REFERENCE, "reference jump: %s", fb_fault_name(f));
         }
 
         fb_controller_init(&c, th);
@@ -205,6 +235,44 @@ int main(int argc, char **argv)
               "zero torque after the hold");
         CHECK(f == FB_FAULT_TRACKING_ERROR, "still latched: %s", fb_fault_name(f));
         CHECK(strcmp(fb_fault_name(FB_FAULT_STUCK_ENCODER), "stuck_encoder") == 0, "names");
+    }
+    /* the controlled stop along the path: an operator's stop on a straight joint-space path,
+     * the robot on its reference (readings = the reference used, no quantisation) */
+    {
+        fb_controller c = make(&gf, 0.0, 0);
+        line_path path = {{th[0], th[1]}, {1.0, -0.5}};
+        double ref[2], w[2], a[2], prev_speed = 1e300, s_end, duration;
+        long k, stop_at = 100, n;
+        int on_line = 1, slowing = 1;
+        c.config.quantize = 0;
+        fb_controller_set_path(&c, line_at, &path);
+        fb_controller_init(&c, th);
+        for (k = 0; k < stop_at; ++k) {
+            line_at(&path, (double)k * c.dt, ref, w, a);
+            fb_controller_set_reference_time(&c, (double)k * c.dt);
+            fb_controller_tick(&c, k ? ref : th, 1, ref, w, a, &out);
+        }
+        fb_controller_request_stop(&c);
+        CHECK(fb_controller_stopping(&c) && c.monitor.stop_kind == FB_STOP_PATH, "path stop");
+        duration = 1.5 * fmax(1.0 / c.limits.stop_deceleration[0],
+                              0.5 / c.limits.stop_deceleration[1]);
+        CHECK_CLOSE(c.monitor.stop_duration, duration, 1e-15, "1.5 max |w| / deceleration");
+        s_end = (double)(stop_at - 1) * c.dt + 0.5 * duration;
+        n = (long)ceil(duration / c.dt) + 10;
+        for (k = 0; k < n; ++k) {
+            double speed;
+            fb_controller_tick(&c, ref, 1, ref, w, a, &out); /* reading: the last reference */
+            fb_controller_stop_reference(&c, ref, w, a);
+            speed = fabs(w[0]) + fabs(w[1]);
+            slowing &= speed <= prev_speed + 1e-12;
+            prev_speed = speed;
+            /* on the path: theta - theta0 along the rate (1, -0.5) */
+            on_line &= fabs((ref[0] - th[0]) * -0.5 - (ref[1] - th[1]) * 1.0) < 1e-12;
+        }
+        CHECK(on_line && slowing, "the stop's reference stays on the path and slows down");
+        CHECK(w[0] == 0.0 && w[1] == 0.0 && a[0] == 0.0 && a[1] == 0.0, "at rest");
+        CHECK_CLOSE(ref[0], th[0] + s_end, 1e-12, "comes to rest half the duration further on");
+        CHECK(fb_controller_stopping(&c) && fabs(out.tau_applied[0]) > 0, "then holds");
     }
     return check_report("test_control");
 }

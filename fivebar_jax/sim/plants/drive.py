@@ -18,7 +18,7 @@ import numpy as np
 
 from fivebar_jax.model import drive as drv
 from fivebar_jax.model.dynamics import forward_dynamics
-from fivebar_jax.model.friction import friction_torque
+from fivebar_jax.model.friction import friction_torque, without_friction
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.sim.plants.analytic import INTEGRATORS, AnalyticPlant
 from fivebar_jax.struct import pytree_dataclass, static_field
@@ -77,13 +77,6 @@ class DrivePlant:
     def drive(self) -> drv.DriveParams:
         return self.params.drive
 
-    def _link_params(self) -> FiveBarParams:
-        """The link side of a compliant transmission: no armature, no friction."""
-        a = self.params.actuators
-        z = jnp.zeros_like(jnp.asarray(a.armature))
-        return self.params.replace(actuators=a.replace(armature=z, viscous=z, coulomb=z,
-                                                       stribeck_static=z))
-
     def init(self, theta0, omega0) -> DriveState:
         """At rest in the transmission: rotor on the link, no motor torque yet."""
         th = jnp.asarray(theta0)
@@ -107,22 +100,41 @@ class DrivePlant:
         tau_t = drv.transmission_torque(self.drive, state.rotor - state.theta,
                                         state.rotor_rate - state.omega,
                                         self.backlash_smoothing)
-        link = forward_dynamics(self._link_params(), state.theta, state.omega, tau_t)
+        link = forward_dynamics(link_side(self.params), state.theta, state.omega, tau_t)
         rotor = (torque - tau_t - friction_torque(a, state.rotor_rate)) / a.armature
         return link, rotor
 
     def step(self, state: DriveState, tau, dt):
         """``substeps`` integration steps over dt [s] under the command tau (2,) [N m]."""
-        h = dt / self.substeps
         tc = self.drive.current_time_constant
+        return drive_substeps(self.accelerations, lambda t: drv.current_loop_decay(tc, t),
+                              state, tau, dt, self.integrator, self.substeps)
 
-        def torque_at(s, t):  # the current loop's torque t seconds into the substep
-            return tau + (s.torque - tau) * drv.current_loop_decay(tc, t)
 
-        sub = _rk4 if self.integrator == "rk4" else _euler
-        for _ in range(self.substeps):
-            state = sub(self, state, torque_at, h)
-        return state
+def link_side(params: FiveBarParams) -> FiveBarParams:
+    """The link side of a compliant transmission: the params without armature and friction
+    (those act on the rotor)."""
+    a = params.actuators
+    z = jnp.zeros_like(jnp.asarray(a.armature))
+    return params.replace(actuators=without_friction(a).replace(armature=z))
+
+
+def drive_substeps(accelerations, decay, state: DriveState, tau, dt, integrator: str,
+                   substeps: int) -> DriveState:
+    """``substeps`` steps of ``integrator`` over dt [s] under the command tau [N m]:
+    accelerations(state, torque) -> (link, rotor or None) and decay(t), the current loop's
+    ``current_loop_decay`` after t s, are the plant's (decay None: an ideal current loop, the
+    torque is tau). The state's leaves need only +, - and * (arrays of any shape, or the fused
+    kernel's per-joint pairs)."""
+    h = dt / substeps
+
+    def torque_at(s, t):  # the current loop's torque t seconds into the substep
+        return tau if decay is None else tau + (s.torque - tau) * decay(t)
+
+    sub = _rk4 if integrator == "rk4" else _euler
+    for _ in range(substeps):
+        state = sub(accelerations, state, torque_at, h)
+    return state
 
 
 def _advance(s: DriveState, h, rates, accels, torque) -> DriveState:
@@ -135,10 +147,10 @@ def _advance(s: DriveState, h, rates, accels, torque) -> DriveState:
                       torque=torque)
 
 
-def _euler(plant: DrivePlant, s: DriveState, torque_at, h) -> DriveState:
+def _euler(accelerations, s: DriveState, torque_at, h) -> DriveState:
     """Semi-implicit Euler: rates with the accelerations at the step's start, then angles with
     the new rates; the torque at the start of the step acts over it."""
-    a, ra = plant.accelerations(s, torque_at(s, 0.0))
+    a, ra = accelerations(s, torque_at(s, 0.0))
     w = s.omega + h * a
     rw = None if s.rotor is None else s.rotor_rate + h * ra
     return DriveState(theta=s.theta + h * w, omega=w,
@@ -146,11 +158,11 @@ def _euler(plant: DrivePlant, s: DriveState, torque_at, h) -> DriveState:
                       torque=torque_at(s, h))
 
 
-def _rk4(plant: DrivePlant, s: DriveState, torque_at, h) -> DriveState:
+def _rk4(accelerations, s: DriveState, torque_at, h) -> DriveState:
     """Classical RK4 on (angles, rates); the current loop's torque exact at each stage time."""
 
     def deriv(x: DriveState, t):
-        return (x.omega, x.rotor_rate), plant.accelerations(x, torque_at(s, t))
+        return (x.omega, x.rotor_rate), accelerations(x, torque_at(s, t))
 
     k1 = deriv(s, 0.0)
     x2 = _advance(s, 0.5 * h, *k1, s.torque)
@@ -186,7 +198,7 @@ class LatencyPlant:
     fixed_latency: float | None = static_field(None)
 
     @staticmethod
-    def fixed(inner, latency: float) -> "LatencyPlant":
+    def fixed(inner, latency: float) -> LatencyPlant:
         """``inner`` with a latency of ``latency`` s that jit does not trace."""
         return LatencyPlant(inner, None, float(latency))
 
@@ -206,31 +218,43 @@ class LatencyPlant:
     def step(self, state, tau, dt):
         s, previous = state
         latency = self.latency if self.fixed_latency is None else self.fixed_latency
-        if isinstance(latency, jax.core.Tracer):
-            late = jnp.clip(latency, 0.0, dt)
-        else:  # concrete: plain floats, which plants with a fixed step (MuJoCo) need
-            late = float(np.clip(np.asarray(latency, dtype=float), 0.0, dt))
-        if not (isinstance(late, float) and late == 0.0):
-            s = self.inner.step(s, previous, late)
-        if not (isinstance(late, float) and late == dt):
-            s = self.inner.step(s, tau, dt - late)
+        s = split_by_latency(self.inner.step, s, previous, tau, latency, dt)
         return (s, jnp.asarray(tau) + jnp.zeros_like(previous))
+
+
+def split_by_latency(step, state, previous, tau, latency, dt):
+    """state after one tick of dt [s] whose first ``latency`` s (clipped to [0, dt]) run under
+    the previous command and the rest under tau: step(state, torque, duration) -> state.
+    latency: a scalar, or per-robot values (B,) of a batch. A concrete scalar stays a Python float (plants with a fixed step, MuJoCo's, need one) and a
+    part of zero length is not run; a traced one runs both parts."""
+    if isinstance(latency, jax.core.Tracer) or np.ndim(latency) > 0:
+        late = jnp.clip(latency, 0.0, dt)
+    else:
+        late = float(np.clip(np.asarray(latency, dtype=float), 0.0, dt))
+    if not (isinstance(late, float) and late == 0.0):
+        state = step(state, previous, late)
+    if not (isinstance(late, float) and late == dt):
+        state = step(state, tau, dt - late)
+    return state
 
 
 def make_plant(params: FiveBarParams, integrator: str = "rk4", substeps: int = 1,
                drive_substeps: int = 4, backlash_smoothing: float = 0.0,
-               latency: bool | None = None):
+               latency: bool | None = None, current_loop: bool | None = None):
     """The plant of ``params``: ``AnalyticPlant`` for the ideal drive (today's model, the
     fastest), else ``DrivePlant`` (``drive_substeps`` integration steps per tick, or per part
     of a tick split by the latency), wrapped in ``LatencyPlant`` when the drive has latency.
 
-    latency: None decides from the params' values (needs them concrete); True / False forces
-    the wrapper (e.g. for a batch whose sampled latencies are traced).
+    latency, current_loop: None decides from the params' values (traced values count as
+    present); True / False forces the wrapper or the current loop's plant (e.g. for a batch
+    whose sampled values are traced).
     """
     d = params.drive
     if latency is None:
         latency = not drv.concretely_zero(d.latency)
-    if d.compliant or not drv.concretely_zero(d.current_time_constant):
+    if current_loop is None:
+        current_loop = not drv.concretely_zero(d.current_time_constant)
+    if d.compliant or current_loop:
         plant = DrivePlant(params, integrator, drive_substeps, backlash_smoothing)
     else:
         plant = AnalyticPlant(params, integrator, substeps)

@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fivebar_jax.model import kinematics as kin
+from fivebar_jax.model.friction import FRICTION_TERMS
 from fivebar_jax.model.params import FiveBarParams, validate_params
 
 # qpos / qvel order of the generated model (depth-first body order of the two chains)
@@ -163,9 +164,11 @@ def mjcf_xml(params: FiveBarParams, settings: SimSettings | None = None, **overr
     settings = (settings or SimSettings()).replace(**overrides)
     validate_params(params)
     a = params.actuators
-    if np.any(np.asarray(a.stribeck_static) > 0):
-        raise ValueError("params.actuators.stribeck_static > 0: MuJoCo's joint friction has no "
-                         "Stribeck term; set it to 0 to build the MuJoCo model")
+    for term in FRICTION_TERMS:  # damping and frictionloss carry the others
+        value = np.asarray(getattr(a, term.name))
+        if term.coefficient and not term.in_mujoco and np.any(value > 0):
+            raise ValueError(f"params.actuators.{term.name} > 0: MuJoCo's joint friction has no "
+                             f"{term.label} term; set it to 0 to build the MuJoCo model")
     l1, l2, l3, l4, l5 = np.asarray(params.lengths)
     mass, izz = np.asarray(params.mass), np.asarray(params.inertia)
     rc, beta = np.asarray(params.com_distance), np.asarray(params.com_angle)

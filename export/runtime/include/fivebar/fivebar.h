@@ -67,6 +67,14 @@ void fb_model_sha256(const fb_model *m, char hex[65]);
  * |z| <= radius, the roots found by Aberth-Ehrlich iteration. dt [s], filter_a = exp(-2 pi fc dt) or 0, delay_ticks 0 or 1. */
 int fb_joint_sampled_data_stable(double kp, double kv, double ki, double dt, double filter_a,
                                  int delay_ticks, double radius);
+/* The same with the gain file's [drive] in the loop (stability.joints_stable_with_drive):
+ * the command reaches a first-order current loop (time constant current_time_constant [s])
+ * latency_fraction (0..1) of a tick late; every root z = 1 + w of
+ * stability.drive_characteristic_polynomial (built in w) decays at least at min_decay_rate
+ * [1/s]: 2 Re w + |w|^2 <= exp(-2 min_decay_rate dt) - 1. */
+int fb_joint_drive_stable(double kp, double kv, double ki, double dt, double filter_a,
+                          int delay_ticks, double latency_fraction, double current_time_constant,
+                          double min_decay_rate);
 
 /* ---- CSV rows (fivebar-rt eval, step, model, run --reference) ---- */
 typedef enum {
@@ -132,18 +140,37 @@ typedef struct {
 
 const char *fb_fault_name(fb_fault f);
 
-/* The monitors' memory and the controlled stop (limits.stop_mode = FB_STOP_HOLD): from the
- * measured angle and velocity at its start, each joint decelerates at
- * limits.stop_deceleration to rest and the controller (CTC: gravity and the model's dynamics
- * compensated) holds it there for limits.hold_time, then the torque goes to zero. */
+/* The controlled stop decelerates to rest, then holds (limits.stop_mode = FB_STOP_HOLD: CTC at
+ * rest, the model's gravity compensated, for limits.hold_time) or zeroes the torque:
+ *   FB_STOP_PATH   along the reference's path (fb_controller_set_path): its path time s is
+ *                  time-scaled from the speed 1 at the fault to 0 by a smoothstep
+ *                  sdot = 1 - 3u^2 + 2u^3, u = tau / T, T = 1.5 max_j |omega_ref_j| /
+ *                  stop_deceleration_j (so the peak |omega_ref s''| is at most
+ *                  stop_deceleration); it comes to rest T / 2 of path time further on.
+ *   FB_STOP_JOINTS each joint from its measured angle and velocity at stop_deceleration (no
+ *                  path given, a reference fault, or the path not defined that far or not
+ *                  usable: non-finite, too fast, a jump). */
+typedef enum { FB_STOP_NONE = 0, FB_STOP_PATH = 1, FB_STOP_JOINTS = 2 } fb_stop_kind;
+
 typedef struct {
     long saturated_ticks[2];      /* consecutive ticks the joint's torque was saturated */
     double saturation_theta[2];   /* encoder reading when that run of saturation began */
     int stopping;                 /* 1 while the controlled stop runs */
     int stopped;                  /* 1 once the stop has ended (zero torque from then on) */
     long stop_tick;               /* tick the stop began, -1: none */
-    double stop_theta[2], stop_omega[2];
+    long stop_origin;             /* the tick its reference's time tau counts from */
+    fb_stop_kind stop_kind;
+    double stop_theta[2], stop_omega[2]; /* FB_STOP_JOINTS: the measured state at its start */
+    double stop_s0, stop_duration; /* FB_STOP_PATH: path time at the fault, T [s] */
+    double stop_rest;             /* tau [s] from which it is at rest */
+    int have_ref;                 /* the reference the last tick used (tick ref_tick): */
+    long ref_tick;
+    double ref_th[2], ref_w[2], ref_a[2], ref_time;
 } fb_monitor_state;
+
+/* The reference's path at path time s [s] (the reference's own time): theta, its derivatives
+ * d/ds and d^2/ds^2. Returns 0 where it is not defined (past its end). */
+typedef int (*fb_path_fn)(void *ctx, double s, double th[2], double w[2], double a[2]);
 
 typedef struct {
     fb_model model;
@@ -157,6 +184,9 @@ typedef struct {
     fb_fault fault;     /* latched until fb_controller_init */
     long fault_tick;
     long tick;
+    fb_path_fn path;    /* NULL: the controlled stop is FB_STOP_JOINTS */
+    void *path_ctx;
+    double reference_time; /* path time of the reference the next tick gets */
 } fb_controller;
 
 /* Encoder quantisation of theta as in ctc.quantize: theta + (round(theta/q) q - theta). */
@@ -198,6 +228,13 @@ void fb_controller_request_stop(fb_controller *ctl);
 int fb_controller_stopped(const fb_controller *ctl);
 /* 1 while the controlled stop runs. */
 int fb_controller_stopping(const fb_controller *ctl);
+/* The controlled stop follows the reference's path (set after fb_controller_setup). */
+void fb_controller_set_path(fb_controller *ctl, fb_path_fn path, void *ctx);
+/* The path time [s] of the reference the next tick is given (the loop's t). */
+void fb_controller_set_reference_time(fb_controller *ctl, double t);
+/* Upper bound [s] on a controlled stop: deceleration (with a fall-back from the path to the
+ * joints) and hold. */
+double fb_controller_longest_stop(const fb_controller *ctl);
 /* The reference the last tick of the controlled stop followed. */
 void fb_controller_stop_reference(const fb_controller *ctl, double th[2], double w[2],
                                   double a[2]);

@@ -43,7 +43,7 @@ typedef enum {
     FB_ERR_UNSTABLE_GAINS = 14, /* continuous loop not Hurwitz: kv kp <= ki (Routh-Hurwitz of s^3 + kv s^2 + kp s + ki) */
     FB_ERR_LIMIT_EXCEEDS_ACTUATOR = 15, /* torque_limit or max_velocity above the rating by more than its tolerance */
     FB_ERR_INVALID_VALUE = 16, /* a value outside its physical range or allowed set, or an impossible geometry */
-    FB_ERR_SAMPLED_DATA_UNSTABLE = 17, /* a joint's discrete closed loop (encoder differences, filter, integral, hold, delay at controller.rate_hz) has a pole outside the decay bound */
+    FB_ERR_SAMPLED_DATA_UNSTABLE = 17, /* a joint's discrete closed loop (encoder differences, filter, integral, hold, delay at controller.rate_hz, the [drive] latency and current loop) has a pole outside the decay bound */
     FB_ERR_RATE_MISMATCH = 18, /* controller.rate_hz is not the controller.tuned_rate_hz the gains were tuned for */
     FB_ERR_SATURATION_OFF = 19, /* controller.saturate = false: the torque would not be limited to torque_limit */
     FB_ERR_NOT_REGULAR_FILE = 20, /* a directory, FIFO, device or socket given as the file */
@@ -55,7 +55,7 @@ typedef enum {
 /* Latched runtime faults (fivebar_jax.spec.errors.FAULTS). */
 typedef enum {
     FB_FAULT_NONE = 0, /* zero stop: no fault */
-    FB_FAULT_NONFINITE = 1, /* zero stop: NaN/inf in a reading, a reference or a torque */
+    FB_FAULT_NONFINITE = 1, /* zero stop: NaN/inf in a reading or a torque */
     FB_FAULT_ENCODER_LOST = 2, /* zero stop: the hardware reported no valid encoder reading */
     FB_FAULT_OVERSPEED = 3, /* zero stop: raw encoder velocity beyond limits.max_velocity */
     FB_FAULT_SINGULARITY = 4, /* zero stop: unassemblable reading or a singularity measure below limits.singularity_margin */
@@ -64,7 +64,8 @@ typedef enum {
     FB_FAULT_STUCK_ENCODER = 7, /* zero stop: torque saturated for limits.stuck_encoder_time with fewer than limits.stuck_encoder_counts counts of measured motion (blocked robot or frozen encoder) */
     FB_FAULT_OVERRUN = 8, /* controlled stop: limits.overrun_limit late ticks in a row (the encoder read more than 1.5 periods after the previous one, or on hardware a tick that ended past its deadline) */
     FB_FAULT_TORQUE_WRITE = 9, /* zero stop: the hardware refused a torque command */
-    FB_FAULT_COUNT_ = 10
+    FB_FAULT_REFERENCE = 10, /* controlled stop: a reference mid-run that is NaN/inf, faster than limits.max_velocity or jumps more than max_velocity allows in a tick (the stop then decelerates each joint from its measured velocity: the path cannot be trusted) */
+    FB_FAULT_COUNT_ = 11
 } fb_fault;
 
 /* [provenance] Where this file came from. */
@@ -109,9 +110,9 @@ typedef struct {
     double stuck_encoder_time; /* window of the stuck-encoder monitor [s] */
     int stuck_encoder_counts; /* a joint saturated over the whole window that moved fewer counts: stuck_encoder fault [counts] */
     int overrun_limit; /* that many consecutive overruns: overrun fault [ticks] */
-    int stop_mode; /* controlled stop: 0 zero torque, 1 decelerate at stop_deceleration from the measured velocity, then hold the position (CTC with gravity compensation) */
-    double stop_deceleration[2]; /* joint deceleration of the controlled stop [rad/s^2] */
-    double hold_time; /* how long the controlled stop holds before the torque goes to zero [s] */
+    int stop_mode; /* after the controlled stop's deceleration to rest: 0 zero torque, 1 hold the position (CTC at rest: the model's gravity compensated) for hold_time, then zero torque */
+    double stop_deceleration[2]; /* peak joint deceleration of the controlled stop: along the path the reference is time-scaled to rest over 1.5 max_j |omega_ref_j| / stop_deceleration_j (smoothstep of the path speed); otherwise each joint decelerates at it from its measured velocity [rad/s^2] */
+    double hold_time; /* how long the controlled stop holds at rest (stop_mode 1) before the torque goes to zero [s] */
 } fb_limits;
 
 /* [actuators] Drive train per joint (fivebar_jax.model.params.ActuatorParams). */
@@ -143,6 +144,12 @@ typedef struct {
     fb_actuators act; /* [actuators] */
 } fb_model;
 
+/* [drive] What the drive adds between the torque command and the joint (fivebar_jax.model.drive.DriveParams), as far as the loader's sampled-data rule models it; optional: absent keys are the ideal drive (written only when it is not ideal). The transmission's stiffness, damping and backlash and the encoder's side are not here: the rule and the monitors do not use them. */
+typedef struct {
+    double latency; /* from the encoder reading to the applied torque; at most one period (whole ticks are controller.delay_ticks) [s] */
+    double current_time_constant[2]; /* first-order current (torque) loop; 0: ideal [s] */
+} fb_drive;
+
 /* schema "fivebar-gains/2": Everything the robot loads: gains, controller settings, monitor limits, the model the CTC law inverts, the robot's identity and provenance. */
 typedef struct {
     fb_provenance provenance;
@@ -151,6 +158,7 @@ typedef struct {
     fb_gains gains;
     fb_limits limits;
     fb_model model;
+    fb_drive drive;
 } fb_gain_file;
 
 /* schema "fivebar-plant/1": The simulated robot of fivebar-rt run --plant (differs from the controller's model). */
@@ -179,6 +187,8 @@ typedef struct {
     double allowed[2];
     fb_string_form form;
     const char *unit;
+    int optional;     /* 1: an absent key reads as default_value */
+    double default_value[2];
 } fb_key_spec;
 
 /* The validator's rules (fivebar_jax.spec.layout.GAIN_RULES), each with its code. */
@@ -191,9 +201,10 @@ typedef enum {
     FB_RULE_GEOMETRY = 5, /* FB_ERR_INVALID_VALUE: base L1 no longer than the other links together */
     FB_RULE_SATURATION_ON = 6, /* FB_ERR_SATURATION_OFF: controller.saturate is true */
     FB_RULE_RATE_MATCHES_TUNING = 7, /* FB_ERR_RATE_MISMATCH: controller.rate_hz equals controller.tuned_rate_hz */
-    FB_RULE_SAMPLED_DATA_STABILITY = 8, /* FB_ERR_SAMPLED_DATA_UNSTABLE: each joint's discrete loop at rate_hz (fivebar_jax.control.stability.joints_stable): spectral radius <= exp(-SAMPLED_DATA_MIN_DECAY_RATE dt) */
-    FB_RULE_MODEL_HASH = 9, /* FB_ERR_MODEL_HASH: robot.model_sha256 equals the SHA-256 of the model and actuator values */
-    FB_RULE_COUNT_ = 10
+    FB_RULE_DRIVE_LATENCY = 8, /* FB_ERR_INVALID_VALUE: drive.latency at most one period at controller.rate_hz */
+    FB_RULE_SAMPLED_DATA_STABILITY = 9, /* FB_ERR_SAMPLED_DATA_UNSTABLE: each joint's discrete loop at rate_hz, with the [drive] latency and current loop (fivebar_jax.control.stability.joints_stable_with_drive): spectral radius <= exp(-SAMPLED_DATA_MIN_DECAY_RATE dt) */
+    FB_RULE_MODEL_HASH = 10, /* FB_ERR_MODEL_HASH: robot.model_sha256 equals the SHA-256 of the model and actuator values */
+    FB_RULE_COUNT_ = 11
 } fb_rule;
 
 typedef struct {

@@ -122,6 +122,7 @@ typedef struct {
     fb_fault fault;
     long fault_tick;
     long stop_tick;      /* tick the controlled stop began, -1: none */
+    int stop_kind;       /* fb_stop_kind: none, along the path, or per joint (at the end) */
     long stopped_tick;   /* tick from which the torque was zero for good, -1: never */
     int interrupted;     /* 1 when fb_loop_request_stop (SIGINT, SIGTERM) ended the run */
     long late_ticks;     /* reads that came more than 1.5 periods after the previous one */

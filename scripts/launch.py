@@ -1,19 +1,24 @@
-"""Run ``fivebar montecarlo`` as one JAX distributed job of several processes.
+"""Run a ``fivebar`` command as one JAX distributed job of several processes.
 
-On this host, N local processes (each with its own CPU devices, or its GPUs), then the
-statistics of process 0's summary.json equal those of one process:
+The commands that spread their work over the processes (``SPREAD``): ``montecarlo`` (its
+rollouts) and ``tune`` (its --samples plants, gauss-newton or adam). On this host, N local
+processes (each with its own CPU devices, or its GPUs), then process 0's outputs equal those
+of one process (Monte Carlo: the statistics; tune: the gains, to round-off):
 
-    python scripts/launch_montecarlo.py --processes 4 -- \\
+    python scripts/launch.py --processes 4 -- montecarlo \\
         --params params.json --gains gains.json --n 100000 --out runs/mc
+    python scripts/launch.py --processes 4 -- tune \\
+        --params params.json --samples 64 --out runs/gains.json
 
 One process of a job spread over hosts (start it on every host, process ids 0..N-1; process 0's
 host serves the coordinator):
 
-    python scripts/launch_montecarlo.py --coordinator host0:1234 --num-processes 2 \\
-        --process-id 0 -- --params params.json --gains gains.json --n 1000000 --out runs/mc
+    python scripts/launch.py --coordinator host0:1234 --num-processes 2 --process-id 0 -- \\
+        montecarlo --params params.json --gains gains.json --n 1000000 --out runs/mc
 
-Everything after ``--`` goes to ``fivebar montecarlo`` unchanged; every process must see the
-same files. Only process 0 writes OUT/. Exit status: the highest of the processes'.
+Everything after ``--`` is the ``fivebar`` command line; every process must see the same files.
+Only process 0 writes outputs. Exit status: the highest of the processes' (a local job stops
+every process once one fails: the others would wait for it in a collective).
 """
 
 from __future__ import annotations
@@ -23,6 +28,10 @@ import os
 import socket
 import subprocess
 import sys
+import time
+import traceback
+
+SPREAD = ("montecarlo", "tune")  # the fivebar commands that spread over the processes
 
 
 def _free_port() -> int:
@@ -33,7 +42,8 @@ def _free_port() -> int:
 
 def run_process(coordinator: str, num_processes: int, process_id: int, argv,
                 cpu_devices: int | None) -> int:
-    """This process's part of the job: devices, the distributed runtime, the command."""
+    """This process's part of the job: devices, the distributed runtime, the command
+    (``argv``: the fivebar command line)."""
     if cpu_devices:
         flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
                  if not f.startswith("--xla_force_host_platform_device_count")]
@@ -44,7 +54,18 @@ def run_process(coordinator: str, num_processes: int, process_id: int, argv,
     distributed.initialize(coordinator, num_processes, process_id)
     from fivebar_jax.cli import main as cli
 
-    return cli.main(["montecarlo", *argv])
+    try:
+        code = cli.main(list(argv))
+    except BaseException:  # noqa: BLE001 (a crash: its traceback, then the exit below)
+        traceback.print_exc()
+        code = 1
+    if code != 0:
+        # the distributed runtime's exit waits for every process at a barrier, where the
+        # others, waiting for this one in a collective, never arrive: leave at once
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float | None) -> int:
@@ -57,16 +78,24 @@ def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float |
         if cpu_devices:
             cmd += ["--cpu-devices", str(cpu_devices)]
         procs.append(subprocess.Popen(cmd + ["--", *argv]))
-    codes = []
+    deadline = None if timeout is None else time.monotonic() + timeout
+    timed_out = False
     try:
-        for p in procs:
-            codes.append(p.wait(timeout=timeout))
+        while True:
+            codes = [p.poll() for p in procs]
+            if None not in codes or any(codes):  # all done, or one failed
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                timed_out = True
+                break
+            time.sleep(0.1)
     finally:
         for p in procs:  # one failed or timed out: the others would wait for it forever
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    return max(codes) if len(codes) == len(procs) else 1
+    # a process ended by signal k counts as 128 + k, as in the shell
+    return max([int(timed_out)] + [c if c >= 0 else 128 - c for c in codes if c is not None])
 
 
 def main(argv=None) -> int:
@@ -85,6 +114,9 @@ def main(argv=None) -> int:
                     help="XLA CPU devices per process (default 1; GPUs are unaffected)")
     ap.add_argument("--timeout", type=float, help="seconds to wait for the local processes")
     args = ap.parse_args(own)
+    command = next((a for a in rest if not a.startswith("-")), None)  # after fivebar's options
+    if command not in SPREAD:
+        ap.error(f"after -- give the fivebar command line, one of {', '.join(SPREAD)}")
     if args.processes is not None:
         if args.processes < 1 or args.coordinator is not None:
             ap.error("--processes N (N >= 1) starts a local job; leave out --coordinator")
