@@ -455,12 +455,8 @@ def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
     ki = np.where(rng.random(n) < 0.2, 0.0, kv * kp * 10.0 ** rng.uniform(-6, 0, n))
     cutoff = np.where(rng.random(n) < 0.5, 0.0, 10.0 ** rng.uniform(1, 3.3, n))
     delay = rng.integers(0, 2, n).astype(float)
-    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay, np.zeros(n), np.zeros(n)])
-    text = _STABILITY_HEADER + "\n".join(
-        ",".join(repr(float(x)) for x in r) for r in rows) + "\n"
-    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
-                          timeout=60, check=True)
-    c = np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
+    c = _c_stability_verdicts(
+        rt, np.column_stack([kp, kv, ki, rate, cutoff, delay, np.zeros(n), np.zeros(n)]))
     py, margin = np.zeros(n, bool), np.zeros(n)
     for i in range(n):
         cfg = ctl.ControllerConfig(rate_hz=rate[i], velocity_cutoff_hz=cutoff[i] or None,
@@ -478,6 +474,16 @@ def test_sampled_data_rule_in_c_equals_stability_joints_stable(build):
 
 
 _STABILITY_HEADER = "kp,kv,ki,rate_hz,velocity_cutoff_hz,delay_ticks,latency,current_time_constant\n"
+
+
+def _c_stability_verdicts(rt, rows):
+    """fivebar-rt stability's verdict (stable or not) of each row of ``rows`` (n, 8): kp, kv,
+    ki, rate [Hz], velocity cutoff [Hz] (0: none), delay [ticks], latency [s], current-loop
+    time constant [s]."""
+    text = _STABILITY_HEADER + "\n".join(",".join(repr(float(x)) for x in r) for r in rows) + "\n"
+    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
+                          timeout=60, check=True)
+    return np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
 
 
 def test_drive_rule_in_c_equals_stability_joints_stable_with_drive(build):
@@ -499,11 +505,7 @@ def test_drive_rule_in_c_equals_stability_joints_stable_with_drive(build):
     latency = rng.uniform(0, 1, n) / rate * (rng.random(n) < 0.8)
     tc = np.where(rng.random(n) < 0.3, 0.0, 10.0 ** rng.uniform(-5, -2, n))
     latency[(latency == 0) & (tc == 0)] = 0.5 / rate[(latency == 0) & (tc == 0)]
-    rows = np.column_stack([kp, kv, ki, rate, cutoff, delay, latency, tc])
-    text = _STABILITY_HEADER + "\n".join(",".join(repr(float(x)) for x in r) for r in rows) + "\n"
-    proc = subprocess.run([str(rt), "stability"], input=text, capture_output=True, text=True,
-                          timeout=60, check=True)
-    c = np.array([int(x) for x in proc.stdout.split()[1:]], dtype=bool)
+    c = _c_stability_verdicts(rt, np.column_stack([kp, kv, ki, rate, cutoff, delay, latency, tc]))
     py, margin = np.zeros(n, bool), np.zeros(n)
     for i in range(n):
         cfg = ctl.ControllerConfig(rate_hz=rate[i], velocity_cutoff_hz=cutoff[i] or None,

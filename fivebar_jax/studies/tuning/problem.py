@@ -21,6 +21,7 @@ from fivebar_jax.control import trajectories as tr
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.struct import pytree_dataclass, static_field
 from fivebar_jax.studies import montecarlo as mc
+from fivebar_jax.traced import persistent_jit
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)  # s, the paper's circle at these periods
 RISKS = ("mean", "cvar", "worst")
@@ -87,10 +88,26 @@ def paper_circles(p: FiveBarParams, periods=DEFAULT_PERIODS, duration: float = 3
     """The paper's circle at each period, from rest (``ramp`` s speed-up), over ``duration`` s:
     a reference batch (theta, omega, alpha), each (len(periods), T, 2)."""
     t = tr.ticks(duration, rate_hz)
-    trajs = [tr.circle(p, t, period=float(T), ramp=ramp, **circle_kw) for T in periods]
-    for traj in trajs:
-        tr.check_trajectory(p, traj)
-    return tuple(jnp.stack([traj.reference[k] for traj in trajs]) for k in range(3))
+    center = jnp.asarray(circle_kw.pop("center", tr.PAPER_CIRCLE_CENTER), t.dtype)
+    diameter = jnp.asarray(circle_kw.pop("diameter", tr.PAPER_CIRCLE_DIAMETER), t.dtype)
+    circles = _circles_program(ramp, **circle_kw)
+    batch = circles(p, t, jnp.asarray([float(T) for T in periods], t.dtype), center, diameter)
+    tr.check_trajectory(p, batch)
+    return batch.reference
+
+
+@functools.cache
+def _circles_program(ramp, start_angle=-math.pi / 2, mode=None):
+    """``tr.circle`` at a batch of periods as one program kept across processes: traced op
+    by op, the circles' inverse kinematics would make a warm process compile and fetch
+    every operation from the caches. ramp [s], start_angle [rad] and mode are fixed by the
+    program (``tr.circle`` branches on ramp == 0); the returned function takes
+    (p, t (T,), periods (B,), center (2,), diameter) and gives a Trajectory of (B, T, ...)."""
+    def circles(p, t, periods, center, diameter):
+        return jax.vmap(lambda period: tr.circle(p, t, center, diameter, period, ramp,
+                                                 start_angle, mode))(periods)
+
+    return persistent_jit(circles, (ramp, start_angle, mode))
 
 
 def encoder_phases(references, resolution, k: int):

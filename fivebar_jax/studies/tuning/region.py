@@ -117,7 +117,17 @@ class MarginCheck:
         return worst
 
     def ok(self, gains: ctl.Gains) -> bool:
-        return self.report(gains)["ok"]
+        """``report(gains)["ok"]``, ending at the first drive whose loops miss a margin (the
+        initial gains' bisection asks this dozens of times)."""
+        omegas, responses = self.responses
+        rho_max = st.max_spectral_radius(self.config, self.min_decay_rate)
+        for pair, resp in zip(self.drives, responses):
+            r = mg.margins(gains, list(pair), self.config, omegas, resp)
+            if not (max(r["spectral_radius"]) <= rho_max
+                    and min(r["gain_margin"]) >= self.min_gain_margin
+                    and min(r["phase_margin_deg"]) >= self.min_phase_margin_deg):
+                return False
+        return True
 
 
 @dataclasses.dataclass(frozen=True)
