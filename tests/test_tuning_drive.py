@@ -62,6 +62,23 @@ def test_slowed_initial_gains_keep_the_margins():
     assert min(report["gain_margin"]) >= 2 and min(report["phase_margin_deg"]) >= 40
 
 
+def test_margin_check_ok_agrees_with_its_report():
+    """``MarginCheck.ok`` stops at the first plant that misses a margin; its verdict is the
+    report's on triple-pole gains from far inside to far outside the margins."""
+    p = fb.FiveBarParams.virtual_robot()
+    cfg = ctc.ControllerConfig()
+    unc = mc.Uncertainty().conservative_drive(cfg.dt)
+    drives = tu.linearised_drives(p, p, tu.paper_circles(p, periods=(4.0,), duration=0.2),
+                                  unc, 8)
+    check = tu.MarginCheck(tuple(tuple(d) for d in drives), cfg)
+    verdicts = []
+    for w in np.geomspace(1.0, 3000.0, 25):
+        g = ctc.Gains(kp=np.full(2, 3 * w * w), kv=np.full(2, 3 * w), ki=np.full(2, w**3))
+        verdicts.append(check.ok(g))
+        assert verdicts[-1] == check.report(g)["ok"], w
+    assert verdicts[0] and not verdicts[-1]  # both verdicts occur
+
+
 @pytest.mark.slow
 def test_tuned_gains_keep_margins_and_do_not_saturate_on_a_compliant_robot():
     p = fb.FiveBarParams.virtual_robot()

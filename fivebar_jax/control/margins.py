@@ -35,7 +35,6 @@ import numpy as np
 import scipy.linalg
 
 from fivebar_jax.control.ctc import ControllerConfig, Gains
-from fivebar_jax.traced import persistent_jit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,23 +54,14 @@ class JointDrive:
     encoder_on_motor: bool = True
 
 
-def _mass_matrix_fn(p, theta):
-    from fivebar_jax.model.dynamics import dynamics_terms
-
-    return dynamics_terms(p, theta, jnp.zeros_like(theta))[0]
-
-
-# one program for the tuner's few dozen plants (op by op, each call would dispatch the whole
-# closed-form dynamics anew); it closes over nothing
-_mass_matrix = persistent_jit(_mass_matrix_fn, ())
-
-
 def joint_drives(plant_params, model_params, theta) -> list[JointDrive]:
     """The two joints' ``JointDrive`` of a plant and the controller's model at actuated
     angles theta (2,) [rad] (the diagonal of each mass matrix there)."""
+    from fivebar_jax.model.dynamics import dynamics_terms
+
     th = jnp.asarray(theta)
-    m_plant = np.asarray(_mass_matrix(plant_params, th))
-    m_model = np.asarray(_mass_matrix(model_params, th))
+    m_plant = np.asarray(dynamics_terms(plant_params, th, jnp.zeros_like(th))[0])
+    m_model = np.asarray(dynamics_terms(model_params, th, jnp.zeros_like(th))[0])
     d = plant_params.drive
     arm = np.asarray(plant_params.actuators.armature, dtype=float)
     out = []

@@ -90,6 +90,8 @@ def paper_circles(p: FiveBarParams, periods=DEFAULT_PERIODS, duration: float = 3
     t = tr.ticks(duration, rate_hz)
     center = jnp.asarray(circle_kw.pop("center", tr.PAPER_CIRCLE_CENTER), t.dtype)
     diameter = jnp.asarray(circle_kw.pop("diameter", tr.PAPER_CIRCLE_DIAMETER), t.dtype)
+    if circle_kw.get("mode") is not None:  # a key of the programs' cache: hashable
+        circle_kw["mode"] = tuple(circle_kw["mode"])
     circles = _circles_program(ramp, **circle_kw)
     batch = circles(p, t, jnp.asarray([float(T) for T in periods], t.dtype), center, diameter)
     tr.check_trajectory(p, batch)
