@@ -3,7 +3,8 @@
 A bar says "compiling" until its first step is done: the first step of a jitted loop is where
 XLA compiles, often the longest wait of the run, and a bar standing at 0 % through it reads as
 a hang. Bars are drawn only when stderr is a terminal (redirected output stays free of bar
-frames); FIVEBAR_PROGRESS=1 draws them anyway, FIVEBAR_PROGRESS=0 never.
+frames); FIVEBAR_PROGRESS=1 draws them anyway, FIVEBAR_PROGRESS=0 never. Each step also
+raises an interrupt that Python dropped inside a callback (``interrupts``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import os
 import sys
 
 from tqdm.auto import tqdm
+
+from fivebar_jax import interrupts
 
 __all__ = ["progress", "bars_enabled"]
 
@@ -38,6 +41,7 @@ class _Bar(tqdm):
         super().__init__(iterable, desc=label, **kw)
 
     def update(self, n=1):
+        interrupts.raise_if_interrupted()  # one that Python dropped inside a callback
         if self._compiling and n:
             self._compiling = False
             self.set_description_str(self._final_desc or "", refresh=False)
@@ -45,7 +49,9 @@ class _Bar(tqdm):
 
     def __iter__(self):
         if self.disable:
-            yield from self.iterable
+            for x in self.iterable:
+                yield x
+                interrupts.raise_if_interrupted()
             return
         try:  # counted by update() after each item, so "compiling" lasts the first item
             for x in self.iterable:

@@ -23,6 +23,8 @@ import signal
 import sys
 import threading
 
+from fivebar_jax import interrupts
+
 # name -> (module, one-line help). Keep in pipeline order.
 COMMANDS = {
     "pipeline": ("fivebar_jax.cli.pipeline",
@@ -151,18 +153,6 @@ def _given_paths(args, outputs) -> list[str]:
     return found
 
 
-class Interrupted(KeyboardInterrupt):
-    """A signal that ends the command as Ctrl-C does (SIGTERM); ``signum`` says which."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _on_signal(signum, frame):
-    raise Interrupted(signum)
-
-
 def _interrupt_line(exc) -> tuple[str, int]:
     """(what follows "fivebar CMD: ", exit code) of an interrupt."""
     signum = getattr(exc, "signum", signal.SIGINT)
@@ -181,11 +171,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     _depth += 1
     # SIGTERM (a service manager, `kill`, a cluster's scheduler) ends the command as Ctrl-C
-    # does: outputs rolled back, one line. Left alone where the caller chose to ignore it.
-    old_term = None
-    if (_depth == 1 and threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):
-        old_term = signal.signal(signal.SIGTERM, _on_signal)
+    # does: outputs rolled back, one line. Both go through interrupts.on_signal, which keeps
+    # an interrupt that Python dropped inside a callback for the next progress step. Left
+    # alone where the caller chose other handlers.
+    old_handlers = {}
+    if _depth == 1 and threading.current_thread() is threading.main_thread():
+        interrupts.clear()
+        for s, default in ((signal.SIGTERM, signal.SIG_DFL),
+                           (signal.SIGINT, signal.default_int_handler)):
+            if signal.getsignal(s) is default:
+                old_handlers[s] = signal.signal(s, interrupts.on_signal)
     try:
         use_compilation_cache(not args.no_cache)
         from fivebar_jax.io.outputs import OutputTransaction
@@ -204,6 +199,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt as exc:
         if _depth > 1:
             raise
+        interrupts.clear()
         what, code = _interrupt_line(exc)
         print(f"fivebar {args.command}: {what}", file=sys.stderr)
         if argv is None:  # the command line, not a caller in Python
@@ -217,8 +213,8 @@ def main(argv=None) -> int:
             os._exit(code)
         return code
     finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+        for s, handler in old_handlers.items():
+            signal.signal(s, handler)
         _depth -= 1
 
 
