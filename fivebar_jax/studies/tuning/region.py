@@ -108,10 +108,7 @@ class MarginCheck:
                           ("delay_margin_s", min), ("sensitivity_peak", max),
                           ("spectral_radius", max)):
             worst[key] = [float(pick(r[key][j] for r in rows)) for j in range(2)]
-        rho_max = st.max_spectral_radius(self.config, self.min_decay_rate)
-        worst["ok"] = bool(all(r <= rho_max for r in worst["spectral_radius"])
-                           and min(worst["gain_margin"]) >= self.min_gain_margin
-                           and min(worst["phase_margin_deg"]) >= self.min_phase_margin_deg)
+        worst["ok"] = self._keeps_margins(worst)
         worst.update(plants=len(self.drives), min_gain_margin=self.min_gain_margin,
                      min_phase_margin_deg=self.min_phase_margin_deg)
         return worst
@@ -120,14 +117,16 @@ class MarginCheck:
         """``report(gains)["ok"]``, ending at the first drive whose loops miss a margin (the
         initial gains' bisection asks this dozens of times)."""
         omegas, responses = self.responses
+        return all(self._keeps_margins(mg.margins(gains, list(pair), self.config, omegas, resp))
+                   for pair, resp in zip(self.drives, responses))
+
+    def _keeps_margins(self, m: dict) -> bool:
+        """Whether both joints' values in ``m`` (``margins.margins``' keys, lists of two) keep
+        the decay rate, the gain margin and the phase margin."""
         rho_max = st.max_spectral_radius(self.config, self.min_decay_rate)
-        for pair, resp in zip(self.drives, responses):
-            r = mg.margins(gains, list(pair), self.config, omegas, resp)
-            if not (max(r["spectral_radius"]) <= rho_max
-                    and min(r["gain_margin"]) >= self.min_gain_margin
-                    and min(r["phase_margin_deg"]) >= self.min_phase_margin_deg):
-                return False
-        return True
+        return bool(all(r <= rho_max for r in m["spectral_radius"])
+                    and min(m["gain_margin"]) >= self.min_gain_margin
+                    and min(m["phase_margin_deg"]) >= self.min_phase_margin_deg)
 
 
 @dataclasses.dataclass(frozen=True)
