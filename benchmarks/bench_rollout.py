@@ -477,7 +477,8 @@ def measure_c_peer(c_peer, files, batches, ticks, budget_s, threads=None):
 def interleaved(best, c_peer, result, args):
     """Each peer's fastest batch timed once per round, the peers in turn, for
     ``--interleaved-rounds`` rounds; per peer the fastest round and the median over rounds of
-    fused-f32's rate over its rate in the same round."""
+    the fused body's rate over its rate in the same round (the anchor: pallas-f32 where it ran,
+    the GPU's kernel, else fused-f32; the key keeps the name fused_f32_ratio_median)."""
     runs = {name: (lambda c=c, o=o, r=r: jax.block_until_ready(c(o, r)), b)
             for name, (c, o, r, b) in best.items()}
     if "mujoco-c" in result["peers"]:
@@ -494,15 +495,16 @@ def interleaved(best, c_peer, result, args):
                 out = run()
                 sec = out[0]["seconds"] if name == "mujoco-c" else time.perf_counter() - t0
             rates[name].append(b * args.ticks / sec)
-    anchor = rates.get("fused-f32")
-    out = {}
+    anchor_name = "pallas-f32" if "pallas-f32" in rates else "fused-f32"
+    anchor = rates.get(anchor_name)
+    out = {"anchor": anchor_name} if anchor else {}
     for name, rs in rates.items():
         row = {"batch": runs[name][1], "steps_per_s_best": max(rs), "steps_per_s_rounds": rs}
         if anchor:
             row["fused_f32_ratio_median"] = float(np.median([a / r for a, r in zip(anchor, rs)]))
         out[name] = row
         print(f"  {name:18s} batch {row['batch']:>6d}: best {max(rs):.3g} steps/s"
-              + (f"; fused-f32 / this, median of rounds {row['fused_f32_ratio_median']:.3g}x"
+              + (f"; {anchor_name} / this, median of rounds {row['fused_f32_ratio_median']:.3g}x"
                  if anchor else ""), flush=True)
     return out
 

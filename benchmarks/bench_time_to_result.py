@@ -55,7 +55,8 @@ json.dump({"rc": rc, "wall_s": wall, "import_s": import_s, "compile_s": compile_
            "compile_events_s": {k.rsplit("/", 1)[-1]: events.get(k, 0.0) for k in compile_keys},
            "cache_hits": counts.get("/jax/compilation_cache/cache_hits", 0),
            "cache_misses": counts.get("/jax/compilation_cache/cache_misses", 0),
-           "cache_saved_s": events.get("/jax/compilation_cache/compile_time_saved_sec", 0.0)},
+           "cache_saved_s": events.get("/jax/compilation_cache/compile_time_saved_sec", 0.0),
+           "backend": jax.default_backend(), "device": jax.devices()[0].device_kind},
           open(sys.argv[1], "w"))
 """
 
@@ -98,6 +99,9 @@ def main(argv=None):
               "load_average_start": load_average(), "commands": {}}
     import jax
 
+    # this process only makes the logs, on the CPU: on a GPU it would otherwise take the
+    # device's memory (XLA preallocates) from the commands it measures
+    jax.config.update("jax_platforms", "cpu")
     result["machine"]["jax"] = jax.__version__
     logs_dir = os.path.join(work, "logs")
     commands = {
@@ -126,6 +130,7 @@ def main(argv=None):
                   f"{row['cpu_s']:.1f} s, cache hits {row['cache_hits']} / misses "
                   f"{row['cache_misses']}; load {row['load_average']}", flush=True)
         result["commands"][name] = {"argv": commands[name][:1] + ["..."], **rows}
+        result["machine"]["device"] = rows["warm"]["device"]
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
