@@ -15,8 +15,13 @@ closes over; the source hash covers the code. A process that finds the file dese
 instead of tracing, and XLA's compile of it hits the persistent cache. Without a
 compilation cache folder, where exporting fails, or called inside a transformation (its
 arguments are tracers: the program is then part of the caller's), it is plain ``jax.jit``. The program is
-the one ``jax.jit(fn)`` lowers, so its results are the same. Nothing is evicted: a file
-(a few MB with a problem's references inside) stays until the cache folder is cleared.
+the one ``jax.jit(fn)`` lowers, so its results are the same.
+
+The folder is bounded: a file (a few MB with a problem's references inside) is marked used
+(its mtime) each time a process reads it, and after each write the least recently used files
+go until the folder holds at most ``MAX_BYTES`` (each edit or upgrade of the package makes new
+names, so the old files would otherwise stay for good). JAX's own cache beside it is JAX's:
+unbounded unless ``JAX_COMPILATION_CACHE_MAX_SIZE`` is set.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import jax
 import numpy as np
 
 FOLDER = "fivebar-traced"
+MAX_BYTES = 1 << 30  # the traced programs kept, at most [bytes]; the least recently used go
 
 
 # the package's code, wherever its subpackages are installed (identification/ and export/
@@ -140,7 +146,9 @@ class persistent_jit:
 
         try:
             with open(path, "rb") as f:
-                return caller(export.deserialize(bytearray(f.read())))
+                program = caller(export.deserialize(bytearray(f.read())))
+            _mark_used(path)
+            return program
         except Exception:  # not there yet, unreadable or from another JAX: export it anew
             pass
         try:
@@ -154,6 +162,45 @@ class persistent_jit:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
             os.replace(tmp, path)
+            prune(os.path.dirname(path), MAX_BYTES, keep=path)
         except OSError:  # a read-only cache: this process uses it all the same
             pass
         return caller(exported)
+
+
+def _mark_used(path) -> None:
+    try:
+        os.utime(path)
+    except OSError:  # a read-only cache: it is read all the same
+        pass
+
+
+def prune(folder, max_bytes: int, keep=None) -> list[str]:
+    """Delete the least recently used (oldest mtime) programs of ``folder`` until the rest
+    hold at most ``max_bytes``; never ``keep`` (the file just written). Returns the deleted
+    paths. A file another process deletes or replaces meanwhile is skipped: a reader that then
+    misses it exports the program again."""
+    files = []
+    with os.scandir(folder) as entries:
+        for e in entries:
+            if not e.name.endswith(".stablehlo"):
+                continue
+            try:
+                st = e.stat()
+            except OSError:
+                continue
+            files.append((st.st_mtime, st.st_size, e.path))
+    total = sum(size for _, size, _ in files)
+    deleted = []
+    for _, size, path in sorted(files):
+        if total <= max_bytes:
+            break
+        if keep is not None and os.path.abspath(path) == os.path.abspath(keep):
+            continue
+        try:
+            os.unlink(path)
+        except OSError:
+            continue
+        total -= size
+        deleted.append(path)
+    return deleted

@@ -64,3 +64,43 @@ def test_persistent_jit_reads_back_the_same_program(tmp_path):
         np.testing.assert_allclose(np.asarray(d_got), np.asarray(d_want), rtol=1e-12)
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_the_folder_keeps_the_recently_used_programs_within_its_bound(tmp_path, monkeypatch):
+    """Programs written by persistent_jit past MAX_BYTES push out the least recently used
+    ones; a program read back counts as used (it outlives one written before it)."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    folder = tmp_path / traced.FOLDER
+    try:
+        consts = [np.linspace(0.1, 2.0, 50) * (1 + k) for k in range(5)]
+        u, w = jnp.linspace(-1.0, 1.0, 3), LossWeights(tracking=0.3, effort=0.01)
+
+        def program(k):  # a new instance: a new process's view of constants k
+            return traced.persistent_jit(_scan_fn(consts[k]), consts[k])
+
+        names = []
+        for k in range(3):
+            program(k)(u, w)
+            new = set(os.listdir(folder)) - set(names)
+            assert len(new) == 1
+            names.append(new.pop())
+        sizes = [os.path.getsize(folder / n) for n in names]
+        for i, n in enumerate(names):  # ages 3 s apart, the first oldest
+            os.utime(folder / n, (1e9 + 3 * i, 1e9 + 3 * i))
+        program(0)(u, w)  # read back: the first is now the most recently used
+        assert os.path.getmtime(folder / names[0]) > 1e9 + 100
+        # room for three programs: writing a fourth deletes the least recently used, the second
+        monkeypatch.setattr(traced, "MAX_BYTES", sum(sizes) + max(sizes) // 2)
+        program(3)(u, w)
+        left = set(os.listdir(folder))
+        assert names[1] not in left and {names[0], names[2]} <= left and len(left) == 3
+        # a bound below one program keeps only the one just written
+        monkeypatch.setattr(traced, "MAX_BYTES", 1)
+        program(4)(u, w)
+        assert len(os.listdir(folder)) == 1
+        # what is left still gives jax.jit's results
+        for a, b in zip(program(4)(u, w), jax.jit(_scan_fn(consts[4]))(u, w)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
