@@ -18,6 +18,7 @@ from fivebar_jax.struct import pytree_dataclass
 
 PAPER_CIRCLE_CENTER = (0.0775, 0.350)  # m
 PAPER_CIRCLE_DIAMETER = 0.100  # m
+PAPER_CIRCLE_START_ANGLE = -np.pi / 2  # rad: the circle starts at its lowest point
 
 
 @pytree_dataclass
@@ -71,7 +72,7 @@ def from_joint(p: FiveBarParams, t, theta, omega, alpha) -> Trajectory:
 
 
 def circle(p: FiveBarParams, t, center=PAPER_CIRCLE_CENTER, diameter=PAPER_CIRCLE_DIAMETER,
-           period=4.0, ramp=1.0, start_angle=-jnp.pi / 2, mode=None) -> Trajectory:
+           period=4.0, ramp=1.0, start_angle=PAPER_CIRCLE_START_ANGLE, mode=None) -> Trajectory:
     """The paper's circle (counter-clockwise), starting at ``start_angle`` on it from rest.
 
     The angular rate rises from 0 to 2 pi / period over ``ramp`` seconds along a quintic

@@ -99,7 +99,7 @@ def paper_circles(p: FiveBarParams, periods=DEFAULT_PERIODS, duration: float = 3
 
 
 @functools.cache
-def _circles_program(ramp, start_angle=-math.pi / 2, mode=None):
+def _circles_program(ramp, start_angle=tr.PAPER_CIRCLE_START_ANGLE, mode=None):
     """``tr.circle`` at a batch of periods as one program kept across processes: traced op
     by op, the circles' inverse kinematics would make a warm process compile and fetch
     every operation from the caches. ramp [s], start_angle [rad] and mode are fixed by the
