@@ -38,7 +38,7 @@ def _tree(root) -> dict:
 
 
 def _no_staging_text(root):
-    """No file under ``root`` names a temporary folder (``.NAME.tmp-PID-XXXX``)."""
+    """No file under ``root`` names a temporary folder (``.NAME.tmp-HOST-PID-XXXX``)."""
     for rel, data in _tree(root).items():
         assert ".tmp-" not in rel, rel
         if data != "<dir>" and not rel.endswith((".png", ".gif")):
@@ -130,6 +130,51 @@ def test_signals_are_held_while_the_outputs_are_renamed():
         assert seen == [signal.SIGTERM]
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+_STAGING_CHILD = """
+import sys, time
+from fivebar_jax.io.outputs import OutputTransaction
+with OutputTransaction([sys.argv[1]]) as tx:
+    with open(tx.staged(sys.argv[1]), "w") as f:
+        f.write("half")
+    print("staged", flush=True)
+    time.sleep(300)
+"""
+
+
+def test_the_next_run_removes_what_a_run_killed_outright_left(tmp_path, capsys):
+    """SIGKILL (the OOM killer) leaves a run no moment to clean up: its temporary folder stays
+    beside the output until the next run on that output, which deletes it and writes the
+    outputs whole. The temporary folder of a run still going, or of another host, stays."""
+    out = tmp_path / "run"
+
+    def start():
+        p = subprocess.Popen([sys.executable, "-c", _STAGING_CHILD, str(out)],
+                             stdout=subprocess.PIPE, text=True)
+        assert p.stdout.readline().strip() == "staged"
+        return p
+
+    def stages():
+        return {n for n in os.listdir(tmp_path) if ".tmp-" in n}
+
+    killed, running = start(), start()
+    try:
+        stage_of_running = stages()
+        killed.kill()
+        killed.wait()
+        stage_of_running -= {n for n in stages() if f"-{killed.pid}-" in n}
+        assert len(stages()) == 2 and len(stage_of_running) == 1
+        elsewhere = f".run.tmp-otherhost-{killed.pid}-abcd1234"
+        (tmp_path / elsewhere).mkdir()
+        assert cli.main(["simulate", "--out", str(out), "--duration", "0.05",
+                         "--substeps", "1"]) == 0
+        capsys.readouterr()
+        assert stages() == stage_of_running | {elsewhere}
+        assert out.is_dir() and sorted(os.listdir(out))  # the new run's outputs
+    finally:
+        running.kill()
+        running.wait()
 
 
 # --- a failure at a command's last step ------------------------------------------------------

@@ -8,7 +8,7 @@ into a temporary folder beside them and renamed into place at the end: all or no
   current folder or an input is never replaced.
 - The command writes each output at ``tx.staged(path)`` (``tx.redirect(args)``: the command's
   arguments with every output path replaced by its staged one). That is inside a temporary
-  folder created beside the output, on the same filesystem: ``PARENT/.NAME.tmp-PID-XXXX/NAME``
+  folder created beside the output, on the same filesystem: ``PARENT/.NAME.tmp-HOST-PID-XXXX/NAME``
   (one such folder for the outputs of one parent folder; an output inside another output, a
   gains JSON in its plots folder, goes inside that one's staged folder). Folders above an
   output that do not exist yet are made inside the temporary folder too, the topmost of them
@@ -30,9 +30,14 @@ into a temporary folder beside them and renamed into place at the end: all or no
   the renames is delivered once they are done (the outputs are then complete), one during a
   clean-up is dropped (the run is already failing).
 
-A process killed with SIGKILL leaves its temporary folder ``PARENT/.NAME.tmp-PID-XXXX`` (and,
-in the short window of the renames, ``PARENT/.NAME.old-XXXX``) next to the destination; the
-outputs themselves are either all old or all new, except in that window.
+A process killed with SIGKILL (the OOM killer, say) leaves its temporary folder
+``PARENT/.NAME.tmp-HOST-PID-XXXX`` (and, in the short window of the renames,
+``PARENT/.NAME.old-XXXX``) next to the destination; the outputs themselves are either all old
+or all new, except in that window. The next transaction on an output of that NAME in that
+PARENT deletes such temporary folders of its own host whose process is gone (HOST names the
+machine and its PID namespace, so a run on another machine or in another container sharing
+the folder is never taken for a dead one). ``.old`` folders stay: one may hold the only copy
+of the old outputs.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import tempfile
 import threading
 
@@ -52,6 +58,22 @@ class OutputExistsError(ValueError):
 
 
 _OPEN: list["OutputTransaction"] = []  # transactions entered and not yet finished, outer first
+
+
+def _host_tag() -> str:
+    """This machine's name and, on Linux, its PID namespace (two containers of one host name
+    number their processes apart): whose process IDs a temporary folder's PID is."""
+    tag = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:40] or "host"
+    try:
+        tag += f"_{os.stat('/proc/self/ns/pid').st_ino}"
+    except OSError:
+        pass
+    return tag
+
+
+_HOST = _host_tag()
+# a temporary folder's name: .NAME.tmp-HOST-PID-XXXX (HOST has no "-")
+_STAGE_NAME = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)-[^-]+$")
 
 
 def final_path(value):
@@ -109,6 +131,37 @@ def _unit(path) -> str:
 
 def _inside(path, folder) -> bool:
     return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
+def remove_stale_stages(parent, names) -> list[str]:
+    """Delete the temporary folders in ``parent`` that runs killed outright left for an output
+    named in ``names``: those of this host whose process is gone. Returns their paths;
+    what cannot be listed or deleted is left."""
+    removed = []
+    try:
+        entries = os.listdir(parent)
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _STAGE_NAME.match(entry)
+        if (m is None or m["name"] not in names or m["host"] != _HOST
+                or _process_alive(int(m["pid"]))):
+            continue
+        path = os.path.join(parent, entry)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
 
 
 def _unique_sibling(path, tag) -> str:
@@ -190,9 +243,11 @@ class OutputTransaction:
                     if unit not in self._units:
                         self._units.append(unit)
                     parent = os.path.dirname(unit)
+                    remove_stale_stages(parent, {os.path.basename(unit)})
                     if parent not in self._stage:
                         stage = tempfile.mkdtemp(
-                            prefix=f".{os.path.basename(unit)}.tmp-{os.getpid()}-", dir=parent)
+                            prefix=f".{os.path.basename(unit)}.tmp-{_HOST}-{os.getpid()}-",
+                            dir=parent)
                         self._stage[parent] = stage
                         name = os.path.basename(stage)
                         self._name_patterns.append(
