@@ -6,6 +6,7 @@ import signal
 import pytest
 
 from fivebar_jax import interrupts
+from fivebar_jax.cli import main as cli
 from fivebar_jax.progress import progress
 
 
@@ -38,3 +39,25 @@ def test_dropped_interrupt_is_raised_at_the_next_progress_step(drawn, monkeypatc
     assert exc.value.signum == signal.SIGTERM and steps == [0]
     interrupts.clear()
     assert list(progress(range(3))) == [0, 1, 2]  # handled: not again
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_interrupt_dropped_after_the_last_progress_step_still_ends_the_command(
+        tmp_path, capsys, monkeypatch):
+    """A SIGTERM lost in a gc callback while ``fivebar simulate`` writes its summary (after its
+    last progress step): the command ends as interrupted, exit 143, and leaves no output."""
+    from fivebar_jax.io import summary_json
+
+    real = summary_json.write_summary
+
+    def write_summary(*a, **kw):
+        _signal_inside_a_gc_callback(signal.SIGTERM)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(summary_json, "write_summary", write_summary)
+    out = tmp_path / "run"
+    assert cli.main(["simulate", "--out", str(out), "--duration", "0.05",
+                     "--substeps", "1"]) == 143
+    assert capsys.readouterr().err.strip().splitlines()[-1] == \
+        "fivebar simulate: interrupted (SIGTERM)"
+    assert list(tmp_path.iterdir()) == []

@@ -190,6 +190,9 @@ def main(argv=None) -> int:
         with OutputTransaction(paths, getattr(args, "force", False),
                                _given_paths(args, paths)) as outputs:
             code = int(module.run(outputs.redirect(args)) or 0)
+            # an interrupt Python dropped after the command's last progress step: the run
+            # was asked to stop, so its outputs are rolled back as for any other interrupt
+            interrupts.raise_if_interrupted()
             if code != 0:
                 outputs.fail()
         return code
