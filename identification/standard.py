@@ -191,6 +191,8 @@ def feasible_ranges(base, pi_base, prior_pi, template: FiveBarParams, names,
     x = cp.Variable(reg.N_PARAMS)
     c = cp.Parameter(reg.N_PARAMS)
     cons, _ = est.consistency_constraints(cp.multiply(scale, x), min_mass)
+    a_eq, b_eq = _base_equality_rows(base, scale, pi_base)
+    cons.append(a_eq @ x == b_eq)  # the logs' base values: what narrows the ranges
     prob = cp.Problem(cp.Minimize(c @ x), cons)
     out = {}
     for name in names:

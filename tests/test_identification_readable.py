@@ -256,3 +256,22 @@ def test_jackknife_equals_direct_refits(mujoco_logs):
         direct = np.linalg.lstsq(a[keep], b[keep], rcond=None)[0]
         np.testing.assert_allclose(fit, direct, rtol=1e-7, atol=1e-10)
     assert np.all(se > 0)
+
+
+def test_feasible_ranges_are_those_the_base_values_leave():
+    """The ranges of the parameters the logs do not fix are over the consistent vectors with
+    the logs' base values, not physics alone: they hold the truth and most are bounded on
+    both sides (physics alone bounds none of them above)."""
+    prior, truth = gen.cad_prior(), gen.hidden_robot()
+    base = reg.base_parameters(prior)
+    truth_pi = np.asarray(reg.vector_from_params(truth))
+    prior_pi = np.asarray(reg.vector_from_params(prior))
+    free = [n for n, d in zip(reg.PARAM_NAMES, std.determined(base)) if not d]
+    ranges = std.feasible_ranges(base, base.matrix @ truth_pi, prior_pi, prior, free)
+    scale = est.parameter_scale(prior_pi, prior)
+    for name in free:
+        lo, hi = ranges[name]
+        i = reg.index(name)
+        assert lo - 1e-6 * scale[i] <= truth_pi[i] <= hi + 1e-6 * scale[i], (name, lo, hi)
+    bounded = [n for n in free if np.isfinite(ranges[n][0]) and np.isfinite(ranges[n][1])]
+    assert len(bounded) >= len(free) - 4, ranges  # here all but m2 and m5 (no upper bound)
