@@ -253,9 +253,12 @@ def ordinary_ls(problem: Problem, base) -> LSResult:
 
 
 def weighted_ls(problem: Problem, base) -> LSResult:
-    """IDIM-WLS: OLS, then each joint's rows weighted by 1 / (its residual std)."""
+    """IDIM-WLS: OLS, then each joint's rows weighted by 1 / (its residual std); a joint
+    without rows (or without residual) keeps weight 1 (1 / 0 would turn its zero factor into
+    NaN)."""
     ols = ordinary_ls(problem, base)
-    w = 1.0 / ols.sigma
+    has = (problem.count.sum(axis=0) > 0) & (ols.sigma > 0)
+    w = np.where(has, 1.0 / np.where(has, ols.sigma, 1.0), 1.0)
     x, cov, cond = _weighted_ls(problem, base, w)
     return LSResult(x, cov, np.sqrt(np.diag(cov)), _joint_sigma(problem, base, x), w, cond)
 

@@ -156,3 +156,21 @@ def test_bounded_memory_paths_leave_the_fit_unchanged(tmp_path, monkeypatch):
         results.append((wls.pi_base, pi))
     np.testing.assert_allclose(results[1][0], results[0][0], rtol=1e-9)
     np.testing.assert_allclose(results[1][1], results[0][1], rtol=1e-9, atol=1e-12)
+
+
+def test_weighted_ls_with_a_joint_without_rows():
+    """Every kept row on joint 2 (joint 5 below the reversal speed throughout, say): WLS
+    weights that joint's rows as OLS does and keeps joint 5's weight finite, instead of a
+    1 / 0 that turned its zero factor into NaN."""
+    prior = gen.cad_prior()
+    base = reg.base_parameters(prior)
+    rng = np.random.default_rng(3)
+    y_rows = rng.normal(size=(500, reg.N_PARAMS))
+    pi = np.asarray(reg.vector_from_params(prior))
+    builder = est.ProblemBuilder(1)
+    builder.add(0, y_rows, y_rows @ pi + 1e-3 * rng.normal(size=500), np.zeros(500, int))
+    problem = builder.problem()
+    ols, wls = est.ordinary_ls(problem, base), est.weighted_ls(problem, base)
+    assert wls.weights[1] == 1.0 and wls.weights[0] == pytest.approx(1.0 / ols.sigma[0])
+    assert np.all(np.isfinite(wls.pi_base)) and np.all(np.isfinite(wls.cov))
+    np.testing.assert_allclose(wls.pi_base, ols.pi_base, rtol=1e-9, atol=1e-12)
