@@ -132,6 +132,66 @@ def test_signals_are_held_while_the_outputs_are_renamed():
         signal.signal(signal.SIGTERM, old)
 
 
+def test_an_interrupt_while_the_transaction_starts_leaves_no_folder(tmp_path, monkeypatch):
+    """Ctrl-C held while the temporary folders are made is delivered after entry's rollback:
+    no temporary folder, no open transaction (the with-block and __exit__ never run)."""
+    real = out_mod.remove_stale_stages
+
+    def interrupted(*a):
+        signal.raise_signal(signal.SIGINT)  # held: delivered at the end of __enter__
+        return real(*a)
+
+    monkeypatch.setattr(out_mod, "remove_stale_stages", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with OutputTransaction([str(tmp_path / "out.json")]):
+            raise AssertionError("the block ran")
+    assert os.listdir(tmp_path) == [] and out_mod._OPEN == []
+
+
+def test_force_never_puts_a_file_where_a_folder_was(tmp_path):
+    """--force replaces a file by a file and a folder by a folder: a run that wrote a file at
+    a folder's path is refused at the end, the folder as it was, no temporary folder left."""
+    folder = tmp_path / "results"
+    folder.mkdir()
+    (folder / "other_run.csv").write_text("keep")
+    before = _tree(tmp_path)
+    with pytest.raises(OutputExistsError, match="is a folder and this run wrote a file"):
+        with OutputTransaction([str(folder)], force=True) as tx:
+            with open(tx.staged(str(folder)), "w") as f:
+                f.write("{}")
+    assert _tree(tmp_path) == before
+
+
+def test_identify_refuses_a_folder_as_its_params_file(tmp_path, capsys):
+    """`identify --out DIR --force` with DIR a folder: one line, exit 2, DIR untouched (the
+    check sees the real path, not the staged one)."""
+    folder = tmp_path / "results"
+    folder.mkdir()
+    (folder / "other_run.csv").write_text("keep")
+    log = tmp_path / "log.csv"
+    log.write_text("t,theta2,theta5,tau2,tau5\n")
+    before = _tree(tmp_path)
+    assert cli.main(["identify", str(log), "--out", str(folder), "--force"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fivebar identify: error: --out ") and "is a folder" in err, err
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv", [
+    ["tune", "--params", "virtual", "--init", "{g}", "--out", "{g}", "--force"],
+    ["identify", "{g}", "--out", "{g}", "--force"],
+])
+def test_an_output_that_is_also_an_input_is_refused(tmp_path, capsys, argv):
+    g = tmp_path / "g.json"
+    g.write_text('{"kp": [100, 100], "kv": [20, 20], "ki": [10, 10]}')
+    before = _tree(tmp_path)
+    assert cli.main([a.format(g=g) for a in argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"fivebar {argv[0]}: error: ") and "\n" not in err, err
+    assert "an output cannot also be an input" in err and "--out" in err, err
+    assert _tree(tmp_path) == before
+
+
 _STAGING_CHILD = """
 import sys, time
 from fivebar_jax.io.outputs import OutputTransaction

@@ -138,6 +138,20 @@ def test_uncertainty_types_are_strict(tmp_path, doc, needle):
         == 0.1
 
 
+def test_uncertainty_reads_back_what_a_study_records(tmp_path):
+    """null kinematic tolerances (exact), as ``Uncertainty.to_dict`` writes them and
+    docs/formats.md allows, are read back; an integer past float's range is refused in one
+    line, not with an OverflowError."""
+    from fivebar_jax.io.uncertainty_json import read_uncertainty
+    from fivebar_jax.studies.montecarlo import Uncertainty
+
+    recorded = Uncertainty().to_dict()
+    assert all(recorded[k] is None for k in Uncertainty._KINEMATIC)
+    assert read_uncertainty(_write(tmp_path / "u.json", recorded)) == Uncertainty()
+    with pytest.raises(ValueError, match="uncertainty.mass: expected a number"):
+        read_uncertainty(_write(tmp_path / "big.json", {"mass": 10 ** 400}))
+
+
 def test_log_sidecar_types_are_strict(tmp_path):
     from fivebar_jax.identification.logio import validate_log
     from fivebar_jax.io.log_csv import write_log

@@ -12,6 +12,7 @@ written here with the same library (rosbags; no ROS install), MCAP and sqlite3 s
 """
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -208,6 +209,40 @@ def test_bad_mappings_one_line_nothing_written(tmp_path, capsys, text, message):
     assert code == 2 and err.startswith("fivebar identify: error: ") and "\n" not in err
     assert message in err, err
     assert not out.exists()
+
+
+def test_convert_to_a_name_without_extension_can_be_run_again(tmp_path, capsys):
+    """--out NAME writes NAME.csv; a second run with --force replaces it (its outputs list the
+    file it writes), and leaves a user's NAME_seg_notes.csv alone."""
+    msgs = [(T0_NS + k * 10**6, _joint_state(T0_NS + k * 10**6, [0.8, 2.3], [0.0, 0.0]))
+            for k in range(400)]
+    bag = _write_bag(tmp_path / "bag", "mcap", {"/joint_states": msgs})
+    mapping = tmp_path / "map.yaml"
+    mapping.write_text(MAPPING)
+    out = tmp_path / "run"
+    notes = tmp_path / "run_seg_notes.csv"
+    notes.write_text("mine")
+    argv = ["convert", str(bag), "--mapping", str(mapping), "--out", str(out)]
+    assert cli.main(argv) == 0
+    first = (tmp_path / "run.csv").read_bytes()
+    assert cli.main(argv + ["--force"]) == 0, capsys.readouterr().err
+    assert (tmp_path / "run.csv").read_bytes() == first and notes.read_text() == "mine"
+    assert not [n for n in os.listdir(tmp_path) if ".tmp-" in n or ".old-" in n]
+
+
+def test_mapping_scale_written_as_yaml_writes_it(tmp_path):
+    """``scale: 1e-3`` (YAML 1.1 reads it as a string: no dot) is the number 0.001, as in
+    YAML 1.2; a quoted number or a word stays a string and is refused."""
+    from fivebar_jax.io.rosbag import BagError, read_mapping
+
+    mapping = tmp_path / "map.yaml"
+    mapping.write_text(MAPPING.replace("unit: mA}", "unit: A, scale: 1e-3, offset: -2E-1}"))
+    src = read_mapping(mapping).columns["tau5"]
+    assert src.scale == 0.001 and src.offset == -0.2
+    for bad in ("'1e-3'", "milli"):
+        mapping.write_text(MAPPING.replace("unit: mA}", f"unit: A, scale: {bad}}}"))
+        with pytest.raises(BagError, match=r"tau5.scale: expected a number"):
+            read_mapping(mapping)
 
 
 def test_bag_without_mapping_is_refused(tmp_path, capsys):

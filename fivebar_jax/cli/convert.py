@@ -29,12 +29,17 @@ def outputs(args):
     go, so no stale segment stays next to the new ones)."""
     import glob
     import os
+    import re
 
     from fivebar_jax.io.log_csv import sidecar_path
 
     root, ext = os.path.splitext(args.out)
-    segments = sorted(glob.glob(glob.escape(root) + "_seg*" + ext))
-    return [args.out, sidecar_path(args.out)] + [
+    ext = ext or ".csv"  # what convert_bag writes for an OUT without one
+    out = root + ext
+    segment = re.compile(re.escape(root) + r"_seg\d+" + re.escape(ext))
+    segments = sorted(p for p in glob.glob(glob.escape(root) + "_seg*" + ext)
+                      if segment.fullmatch(p))
+    return [args.out] + ([out] if out != args.out else []) + [sidecar_path(out)] + [
         p for s in segments for p in (s, sidecar_path(s))]
 
 

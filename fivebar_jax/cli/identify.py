@@ -51,6 +51,8 @@ def outputs(args):
     """The files and folders this command writes (checked and replaced as one, cli.main)."""
     from fivebar_jax.io.rosbag import is_bag
 
+    if os.path.isdir(args.out):  # here, not in run(): run() sees the staged path
+        raise ValueError(f"--out {args.out} is a folder; give the params JSON file to write")
     report_path, plot_dir = _paths(args.out)
     bags = any(is_bag(p) for p in args.logs + args.holdout)
     return [args.out, report_path, plot_dir] + (
@@ -68,8 +70,6 @@ def run(args) -> int:
     from fivebar_jax.identification.pipeline import identify
     from fivebar_jax.io.rosbag import expand_bags, is_bag
 
-    if os.path.isdir(args.out):
-        raise ValueError(f"--out {args.out} is a folder; give the params JSON file to write")
     if not args.prior_weight >= 0:
         raise ValueError(f"--prior-weight must be >= 0, got {args.prior_weight}")
     prior = load_params(args.prior) if args.prior else None

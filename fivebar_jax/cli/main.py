@@ -141,6 +141,25 @@ def use_compilation_cache(enabled: bool) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def _refuse_an_output_that_is_an_input(args, outputs) -> None:
+    """ValueError when an output path is also the value of another argument (``--prior
+    p.json --out p.json``, a log given as --out): the run would read its own staged,
+    not-yet-written output."""
+    out = {os.path.abspath(str(p)) for p in outputs if p is not None}
+    given: dict[str, list[str]] = {}
+    for key, v in vars(args).items():
+        if key == "command" or key.startswith("_"):
+            continue
+        for x in v if isinstance(v, list) else [v]:
+            if isinstance(x, str) and os.path.abspath(x) in out:
+                given.setdefault(os.path.abspath(x), []).append(key)
+    for path, keys in given.items():
+        if len(keys) > 1:
+            names = " and ".join("--" + k.replace("_", "-") for k in keys)
+            raise ValueError(f"{os.path.relpath(path)} is given to {names}: an output cannot "
+                             "also be an input; write it to another path")
+
+
 def _given_paths(args, outputs) -> list[str]:
     """The existing paths among the command-line values, other than the outputs: what the
     command reads."""
@@ -187,6 +206,7 @@ def main(argv=None) -> int:
 
         module = importlib.import_module(args._module)
         paths = module.outputs(args) if hasattr(module, "outputs") else []
+        _refuse_an_output_that_is_an_input(args, paths)
         with OutputTransaction(paths, getattr(args, "force", False),
                                _given_paths(args, paths)) as outputs:
             code = int(module.run(outputs.redirect(args)) or 0)

@@ -98,9 +98,14 @@ def _fail(error, where, what, v):
 
 
 def is_number(v) -> bool:
-    """A JSON number: int or float, not a bool, finite."""
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)
-            and math.isfinite(float(v)))
+    """A JSON number: int or float, not a bool, finite (an integer past float's range is
+    not)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def json_bool(where, v, error=ValueError) -> bool:

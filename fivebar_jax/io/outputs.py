@@ -256,6 +256,8 @@ class OutputTransaction:
                 self._clean_up()
                 raise
             _OPEN.append(self)
+        if came:  # the with-block never runs, nor __exit__: roll back here
+            self.finish(False)
         _deliver(came)
         return self
 
@@ -301,11 +303,11 @@ class OutputTransaction:
     def finish(self, ok: bool) -> None:
         """Commit (``ok`` and not ``fail()``-ed: rename the staged outputs into place) or roll
         back (delete them). Called once, by ``__exit__``."""
-        if self._done:
-            return
-        self._done = True
-        commit = ok and not self._failed
         with _signals_held() as came:
+            if self._done:
+                return
+            self._done = True  # inside the held block: no signal between it and the work
+            commit = ok and not self._failed
             try:
                 if commit:
                     self._commit()
@@ -332,6 +334,13 @@ class OutputTransaction:
         for _, dst in moves:
             if dst not in listed and os.path.lexists(dst):
                 raise OutputExistsError(f"{os.path.relpath(dst)} exists; not replacing it")
+        for p in self._top:  # --force replaces a file by a file, a folder by a folder
+            new = self.staged(p)
+            if (os.path.lexists(p) and os.path.lexists(new)
+                    and os.path.isdir(p) != os.path.isdir(new)):
+                kinds = ("folder", "file") if os.path.isdir(p) else ("file", "folder")
+                raise OutputExistsError(f"{os.path.relpath(p)} is a {kinds[0]} and this run "
+                                        f"wrote a {kinds[1]} there; not replacing it")
         aside: dict[str, str] = {}
         moved: list[str] = []
         try:

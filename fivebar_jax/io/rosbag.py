@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -132,13 +133,27 @@ def _source(where, d, kind) -> Source:
                   index=d.get("index"), unit=unit, scale=scale, offset=offset)
 
 
+def _yaml_loader():
+    """PyYAML's safe loader that also reads ``1e-3`` (an exponent without a dot) as a
+    number, as YAML 1.2 does; YAML 1.1 makes it a string. Quoted values stay strings."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"), list("-+0123456789"))
+    return Loader
+
+
 def read_mapping(path) -> Mapping:
     """Parse a mapping YAML (see the module docstring); BagError with the reason."""
     import yaml
 
     path = str(path)
     try:
-        d = yaml.safe_load(read_input_bytes(path, BagError))
+        d = yaml.load(read_input_bytes(path, BagError), Loader=_yaml_loader())
     except yaml.YAMLError as exc:
         raise BagError(f"{path}: malformed YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(d, dict) or not isinstance(d.get("columns"), dict):

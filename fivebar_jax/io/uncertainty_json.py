@@ -22,8 +22,9 @@ def uncertainty_from_dict(d, where="uncertainty") -> Uncertainty:
             checked[name] = None if v is None else json_numbers(f"{where}.{name}", v, length=2)
         elif isinstance(defaults[name], tuple):
             checked[name] = json_numbers(f"{where}.{name}", v, length=2)
-        else:
-            checked[name] = json_number(f"{where}.{name}", v)
+        else:  # the kinematic tolerances: null (or absent) is exact
+            checked[name] = json_number(f"{where}.{name}", v,
+                                        allow_none=name in Uncertainty._KINEMATIC)
     try:
         return Uncertainty.from_dict(checked)
     except TypeError as exc:
