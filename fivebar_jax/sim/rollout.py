@@ -50,7 +50,8 @@ class Summary:
     encoder [rad^2] (what a motor-side encoder sees of the tracking; = sse for a rigid
     transmission); sum_dtau2 (2,) [N^2 m^2] and max_dtau (2,) [N m]: the tick-to-tick change of
     the controller's (saturated) torque from the second tick on (chatter). The fused kernel
-    computes the rigid plant's summary and leaves the last three None.
+    leaves the last three None for the ideal drive and computes them with a drive
+    (sse_encoder with a motor-side encoder or an encoder offset).
     """
 
     sse: Any

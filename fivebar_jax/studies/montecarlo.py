@@ -8,7 +8,7 @@ where XLA vectorises a batch differently). The inertia and friction come either 
 widths around the nominal (``Uncertainty``) or from the identification's estimate and
 covariance (``identified.IdentifiedLaw``). Batches are chunked (bounded memory) and each chunk
 is sharded over all devices along its batch axis with ``jax.sharding`` (one code path for one
-or many devices). Studies without encoder noise, offset or random delay run through the fused
+or many devices). Studies without encoder noise or random delay run through the fused
 kernel body (``fused.fused_summary_rollout``: Pallas on a GPU, a component-wise XLA loop
 elsewhere); the others through ``rollout.rollout``. With a specification
 (``requirements.Spec``) a study also reports P(meeting it) and re-runs its worst cases in full

@@ -4,7 +4,7 @@ Gradients: six gains, so forward mode (one ``jvp`` per gain, vmapped) is several
 cheaper than reverse mode through the 1 kHz scan; ``forward_gradient`` gives it a custom VJP
 so ``jax.grad`` and optax line searches use it. The objective and the residuals are functions
 of ``stability.StableGainMap``'s unconstrained coordinates u (6,), +inf (or a constant
-residual of cost 1e12) where the gains fail the traced sampled-data check; ``kernels``
+residual of cost ``OUTSIDE_COST``, 1e12) where the gains fail the traced sampled-data check; ``kernels``
 compiles and caches them per problem.
 """
 
@@ -67,6 +67,11 @@ def make_objective(problem: TuningProblem, gain_map: st.StableGainMap, cfgs,
     return forward_gradient(objective) if forward_mode else objective
 
 
+# the cost of the constant residual vector outside the region: far above any real cost, and
+# read back as "outside" below half of it (the vector's squares sum to it only up to rounding)
+OUTSIDE_COST = 1e12
+
+
 def make_residuals(problem: TuningProblem, gain_map: st.StableGainMap, cfgs,
                    min_decay_rate: float = st.DEFAULT_MIN_DECAY_RATE,
                    with_saturation: bool = False):
@@ -78,7 +83,7 @@ def make_residuals(problem: TuningProblem, gain_map: st.StableGainMap, cfgs,
         gains = gain_map.to_gains(u)
         r, summary = residuals_and_summary(gains, problem)
         ok = jnp.all(stable_in_jit(gains, cfgs, min_decay_rate)) & jnp.all(jnp.isfinite(r))
-        r = jnp.where(ok, r, jnp.sqrt(1e12 / r.shape[0]))
+        r = jnp.where(ok, r, jnp.sqrt(OUTSIDE_COST / r.shape[0]))
         return (r, jnp.max(summary.saturated_ticks)) if with_saturation else r
 
     return residuals
@@ -127,7 +132,7 @@ def cached(kind, problem: TuningProblem, gain_map, cfgs, min_decay_rate, build):
     plants, by identity; its static settings; the region), built once: runs on one problem
     (sweeps over weights, tests) compile once."""
     key = (kind, id(problem.plants), id(problem.model), id(problem.references),
-           id(problem.margin_plants), problem.config, problem.risk, problem.cvar_alpha,
+           id(problem.margin_plants), id(problem.omegas), problem.config, problem.risk, problem.cvar_alpha,
            problem.min_gain_margin, problem.min_phase_margin_deg, problem.weights.error,
            problem.n_plants, gain_map, tuple(cfgs), min_decay_rate)
     hit = _KERNELS.get(key)

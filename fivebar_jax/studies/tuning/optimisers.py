@@ -22,7 +22,7 @@ from fivebar_jax.control import ctc as ctl
 from fivebar_jax.control import stability as st
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.studies import montecarlo as mc
-from fivebar_jax.studies.tuning.kernels import _lbfgs
+from fivebar_jax.studies.tuning.kernels import OUTSIDE_COST, _lbfgs
 from fivebar_jax.studies.tuning.problem import (LossWeights, TuningProblem, linearised_drives,
                                                 make_problem, paper_circles,
                                                 with_margin_plants)
@@ -65,8 +65,10 @@ def tune_gains(plant_params: FiveBarParams, model_params: FiveBarParams, referen
                       cost as +inf outside the sampled-data region; ``steps`` iterations.
     With adam and lbfgs each proposed step is halved, per joint, until that joint passes the
     sampled-data check. target_loss: stop once the best cost is at or below it.
-    problem: a prebuilt ``make_problem`` (then plant/model/references/config/weights/
-    uncertainty/n_samples/seed/risk are not used).
+    problem: a prebuilt ``make_problem`` (then model/config/weights/n_samples/risk are not
+    used; plant_params, references, uncertainty and seed still give the margin check's drives,
+    by default from the problem's first plant and its references, unless ``margin_drives`` is
+    given).
     Under ``jax.distributed`` with several processes (gauss-newton and adam) each process
     rolls out its share of the sampled plants and every process takes the same steps
     (``tuning.spread``): every process must call this with the same arguments, and each
@@ -77,7 +79,8 @@ def tune_gains(plant_params: FiveBarParams, model_params: FiveBarParams, referen
     ``margin_drives``), a stable closed loop with gain margin >= min_gain_margin and phase
     margin >= min_phase_margin_deg (drive, latency and current loop in the loop:
     ``control.margins``), and (unless allow_saturation) no saturated tick on the training
-    rollouts; the cost penalises the sensitivity peak to keep the iterates there. Initial
+    rollouts; the cost penalises gain and phase margins below those bounds
+    (``cost.margin_residuals``) to keep the iterates there. Initial
     gains that break the margins are replaced (``slowed_to_margins``) first.
 
     Returns (gains, report). The gains are the best evaluated iterate that passes both the
@@ -255,7 +258,8 @@ def _run_gauss_newton(problem, region: _Region, u0, steps, target_loss, rec: _Re
         r = np.asarray(r)
         rec.forward_evaluations += 1
         value = float(r @ r)
-        rec.add(u, value if value < 1e12 else math.inf, saturated=float(saturated) > 0)
+        rec.add(u, value if value < 0.5 * OUTSIDE_COST else math.inf,
+                saturated=float(saturated) > 0)
         return r
 
     def jac(x):

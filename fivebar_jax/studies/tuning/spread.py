@@ -35,7 +35,7 @@ from fivebar_jax.control import stability as st
 from fivebar_jax.studies import distributed
 from fivebar_jax.studies.tuning.cost import (margin_residuals, plant_costs, risk_of,
                                              signal_residuals)
-from fivebar_jax.studies.tuning.kernels import cached, stable_in_jit
+from fivebar_jax.studies.tuning.kernels import OUTSIDE_COST, cached, stable_in_jit
 from fivebar_jax.studies.tuning.problem import LossWeights, TuningProblem
 from fivebar_jax.traced import persistent_jit
 
@@ -83,7 +83,7 @@ class SpreadKernels:
         """(r (N,), the largest count of saturated ticks of a rollout)."""
         r, ok, saturated = self._residuals(u, w)
         if not ok:
-            r = np.full_like(r, np.sqrt(1e12 / r.shape[0]))
+            r = np.full_like(r, np.sqrt(OUTSIDE_COST / r.shape[0]))
         return r, saturated
 
     def residuals(self, u, w: LossWeights):
