@@ -137,6 +137,20 @@ def estimate_latency(samples, tracks, eq, base, weights, template,
     its rate over those samples (``TorqueRows``); eq: ``estimators.equations`` of the
     samples; weights (2,): the WLS weight of each joint's rows; template: the params the
     regressor uses."""
+    try:
+        return _estimate_latency(samples, tracks, eq, base, weights, template, torque_timing,
+                                 iterations, groups)
+    except np.linalg.LinAlgError:  # e.g. a log that starts with minutes at rest
+        return LatencyEstimate(latency_s=None, estimate_s=0.0, std_s=float("inf"),
+                               jackknife_std_s=float("inf"),
+                               ci95_s=(float("-inf"), float("inf")), identified=False,
+                               reason="too few usable rows among the logs' first samples for "
+                                      "a latency estimate (singular); not used",
+                               rss_ratio=1.0)
+
+
+def _estimate_latency(samples, tracks, eq, base, weights, template, torque_timing,
+                      iterations, groups) -> LatencyEstimate:
     dt = 1.0 / (1.0 / float(tracks[0][0][1] - tracks[0][0][0]))  # 1 / the log's rate_hz
     rows = TorqueRows(tracks, samples, eq, torque_timing)
     weights = np.asarray(weights)[eq.joint]

@@ -174,3 +174,18 @@ def test_weighted_ls_with_a_joint_without_rows():
     assert wls.weights[1] == 1.0 and wls.weights[0] == pytest.approx(1.0 / ols.sigma[0])
     assert np.all(np.isfinite(wls.pi_base)) and np.all(np.isfinite(wls.cov))
     np.testing.assert_allclose(wls.pi_base, ols.pi_base, rtol=1e-9, atol=1e-12)
+
+
+def test_latency_on_rows_that_cannot_tell_it_is_not_identified(tmp_path, monkeypatch):
+    """The latency is estimated on each log's first samples; when those hold no usable rows
+    (here the first 10 of logs that start at rest; a log that starts with minutes at rest
+    alike) its regressor is singular: identify reports the latency as not identified
+    instead of failing with LinAlgError."""
+    from fivebar_jax.identification import pipeline
+
+    paths = gen.generate_logs(tmp_path, n_runs=3, duration=3.0, seed=2)
+    monkeypatch.setitem(pipeline.LIMITS, "latency_samples", 10)
+    params, report = pipeline.identify(paths, prior=gen.cad_prior(), ranges=False)
+    drive = report["drive"]
+    assert drive["latency_s"] is None and not drive["identified"], drive
+    assert "singular" in drive["reason"], drive["reason"]
