@@ -11,7 +11,7 @@ radians), unassemblable or singular configurations, torque (or current) beyond t
 actuator's limit, a sidecar that disagrees.
 
 Timing: in lenient mode (default) small jitter of the time stamps (every step within
-``JITTER_TOLERANCE`` of the median step) is resampled onto the uniform grid by linear
+``JITTER_TOLERANCE`` of the mean step) is resampled onto the uniform grid by linear
 interpolation; ``strict=True`` rejects any step more than ``STRICT_TOLERANCE`` off.
 Motor currents ``i2``/``i5`` are converted to joint torque with the actuator data of
 ``params`` (torque constant x gear ratio x efficiency).

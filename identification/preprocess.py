@@ -214,11 +214,16 @@ def preprocess_chunks(log, cutoff_hz: float | None = None, method: str = "butter
     track: (t (k,) [s], filtered torque (k, 2) [N m]) at the log's rate, of the piece's rows
     below ``track_rows`` (what ``drive.TorqueRows`` re-aligns), else None. window_rows: rows
     filtered at a time (rounded up to a multiple of the decimation; None: the whole log in
-    one window), each widened by ``filter_margin`` each side.
+    one window), each widened by ``filter_margin`` each side. cutoff_hz None: chosen from
+    the angles of a ``Log``; a ``LogFile`` (not held in memory) needs it given (the pipeline
+    chooses it on the logs' first rows).
     """
     if torque_timing not in TORQUE_TIMING:
         raise ValueError(f"torque_timing must be one of {TORQUE_TIMING}, got {torque_timing!r}")
     rate, n = log.rate_hz, log.n
+    if cutoff_hz is None and not hasattr(log, "theta"):
+        raise ValueError("preprocess of a LogFile needs cutoff_hz (choose_cutoff on its "
+                         "first rows)")
     fc = choose_cutoff(log.theta, rate) if cutoff_hz is None else float(cutoff_hz)
     if not 0 < fc < rate / 2:
         raise ValueError(f"cut-off {fc} Hz must be in (0, {rate / 2}) Hz for a {rate:g} Hz log")
@@ -262,7 +267,7 @@ def preprocess(log, cutoff_hz: float | None = None, method: str = "butter",
                torque_delay_s: float = 0.0, window_rows: int | None = None) -> Samples:
     """Filter, differentiate, trim and decimate one ``Log`` (or ``logio.LogFile``).
 
-    cutoff_hz: None chooses it from the data (``choose_cutoff``); decimation: None keeps
+    cutoff_hz: None chooses it from a ``Log``'s angles (``choose_cutoff``); decimation: None keeps
     about four samples per cut-off period (the filtered signal carries nothing faster);
     reversal_speed [rad/s]: rows slower than this, or within one cut-off period of a
     velocity reversal, are marked keep = False. torque_timing: "zoh" (a command held over
