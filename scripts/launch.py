@@ -17,14 +17,18 @@ host serves the coordinator):
         montecarlo --params params.json --gains gains.json --n 1000000 --out runs/mc
 
 Everything after ``--`` is the ``fivebar`` command line; every process must see the same files.
-Only process 0 writes outputs. Exit status: the highest of the processes' (a local job stops
-every process once one fails: the others would wait for it in a collective).
+Only process 0 writes outputs. Exit status: the highest of the processes' exit codes, those
+ended by a signal counting only when no process exited with a code (a local job stops every
+process once one fails: the others would wait for it in a collective, or abort). Ctrl-C or
+SIGTERM to a local job's launcher goes to each process once (each rolls its outputs back and
+exits 130 / 143); those still running after ``GRACE_S`` are killed.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +36,7 @@ import time
 import traceback
 
 SPREAD = ("montecarlo", "tune")  # the fivebar commands that spread over the processes
+GRACE_S = 30.0  # after Ctrl-C / SIGTERM, how long the local processes have to roll back [s]
 
 
 def _free_port() -> int:
@@ -77,15 +82,32 @@ def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float |
                "--num-processes", str(processes), "--process-id", str(i)]
         if cpu_devices:
             cmd += ["--cpu-devices", str(cpu_devices)]
-        procs.append(subprocess.Popen(cmd + ["--", *argv]))
+        # a session of its own: a terminal's Ctrl-C reaches the launcher only, which passes
+        # it on once (twice, a process would break off its rollback)
+        procs.append(subprocess.Popen(cmd + ["--", *argv], start_new_session=True))
     deadline = None if timeout is None else time.monotonic() + timeout
     timed_out = False
+    stopped: list[tuple[int, float]] = []  # (signal, when) of the first Ctrl-C / SIGTERM
+
+    def forward(signum, frame):
+        if not stopped:
+            stopped.append((signum, time.monotonic()))
+            for p in procs:
+                if p.poll() is None:
+                    p.send_signal(signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         while True:
             codes = [p.poll() for p in procs]
-            if None not in codes or any(codes):  # all done, or one failed
+            if None not in codes:
                 break
-            if deadline is not None and time.monotonic() > deadline:
+            if stopped:  # the processes roll back: wait for them, up to GRACE_S
+                if time.monotonic() > stopped[0][1] + GRACE_S:
+                    break
+            elif any(codes):  # one failed
+                break
+            elif deadline is not None and time.monotonic() > deadline:
                 timed_out = True
                 break
             time.sleep(0.1)
@@ -94,8 +116,16 @@ def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float |
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    # a process ended by signal k counts as 128 + k, as in the shell
-    return max([int(timed_out)] + [c if c >= 0 else 128 - c for c in codes if c is not None])
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    if stopped:
+        return 128 + stopped[0][0]
+    # the codes seen before the kill (those killed count for nothing). A process that exited
+    # with a code tells the cause; one a signal ended (128 + k, as in the shell) counts only
+    # when none did: a process aborts by itself once another has left the job
+    exited = [c for c in codes if c is not None and c > 0]
+    signalled = [128 - c for c in codes if c is not None and c < 0]
+    return max([int(timed_out)] + (exited or signalled))
 
 
 def main(argv=None) -> int:

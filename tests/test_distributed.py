@@ -178,3 +178,39 @@ def test_the_launcher_refuses_a_command_that_does_not_spread():
     proc = subprocess.run([sys.executable, str(LAUNCHER), "--processes", "2", "--",
                            "identify", "--help"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "montecarlo, tune" in proc.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_the_launcher_rolls_every_process_back(tmp_path):
+    """SIGINT to the launcher of a local job (as Ctrl-C in its terminal: the processes run in
+    sessions of their own) goes to each process once: the job exits 130 well within the
+    launcher's grace period, with no output and no temporary folder left."""
+    import os
+    import re
+    import signal
+    import time
+
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({**ctl.Gains.paper_hardware().to_dict(),
+                                 "controller": ctl.ControllerConfig().to_dict()}))
+    out = tmp_path / "mc"
+    cmd = [sys.executable, str(LAUNCHER), "--processes", "2", "--timeout", "600", "--",
+           "montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "200000",
+           "--duration", "5", "--traces", "0", "--integrator", "euler", "--out", str(out)]
+    env = dict(os.environ, FIVEBAR_PROGRESS="1")  # the bar says when the rollouts run
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    seen, deadline = "", time.monotonic() + 300
+    while not re.search(r"[0-9.]+rollout/s", seen):  # a chunk done: compiled, under way
+        ch = proc.stderr.read(1)
+        assert ch and time.monotonic() < deadline, seen[-3000:]
+        seen += ch
+    assert any(".tmp-" in n for n in os.listdir(tmp_path))  # process 0's staged outputs
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    err = seen + err
+    assert proc.returncode == 130, err[-3000:]
+    assert time.monotonic() - t0 < 25, "the processes were killed, not rolled back"
+    assert "fivebar montecarlo: interrupted" in err
+    assert sorted(os.listdir(tmp_path)) == ["gains.json"]
