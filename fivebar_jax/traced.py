@@ -30,12 +30,14 @@ import functools
 import hashlib
 import os
 import tempfile
+import time
 
 import jax
 import numpy as np
 
 FOLDER = "fivebar-traced"
 MAX_BYTES = 1 << 30  # the traced programs kept, at most [bytes]; the least recently used go
+STALE_TMP_S = 3600.0  # a half-written file this old is a killed writer's: deleted [s]
 
 
 # the package's code, wherever its subpackages are installed (identification/ and export/
@@ -177,19 +179,24 @@ def _mark_used(path) -> None:
 
 def prune(folder, max_bytes: int, keep=None) -> list[str]:
     """Delete the least recently used (oldest mtime) programs of ``folder`` until the rest
-    hold at most ``max_bytes``; never ``keep`` (the file just written). Returns the deleted
+    hold at most ``max_bytes``; never ``keep`` (the file just written). Also deletes
+    half-written ``.tmp`` files older than ``STALE_TMP_S``. Returns the deleted programs'
     paths. A file another process deletes or replaces meanwhile is skipped: a reader that then
     misses it exports the program again."""
     files = []
     with os.scandir(folder) as entries:
         for e in entries:
-            if not e.name.endswith(".stablehlo"):
-                continue
             try:
                 st = e.stat()
             except OSError:
                 continue
-            files.append((st.st_mtime, st.st_size, e.path))
+            if e.name.endswith(".tmp") and st.st_mtime < time.time() - STALE_TMP_S:
+                try:  # a writer killed before its rename
+                    os.unlink(e.path)
+                except OSError:
+                    pass
+            if e.name.endswith(".stablehlo"):
+                files.append((st.st_mtime, st.st_size, e.path))
     total = sum(size for _, size, _ in files)
     deleted = []
     for _, size, path in sorted(files):

@@ -95,9 +95,16 @@ def test_the_folder_keeps_the_recently_used_programs_within_its_bound(tmp_path, 
         program(3)(u, w)
         left = set(os.listdir(folder))
         assert names[1] not in left and {names[0], names[2]} <= left and len(left) == 3
-        # a bound below one program keeps only the one just written
+        # a bound below one program keeps only the one just written; a killed writer's old
+        # half-written file goes, a fresh one (a writer still at work) stays
+        (folder / "old.tmp").write_bytes(b"half")
+        os.utime(folder / "old.tmp", (1e9, 1e9))
+        (folder / "fresh.tmp").write_bytes(b"half")
         monkeypatch.setattr(traced, "MAX_BYTES", 1)
         program(4)(u, w)
+        left = os.listdir(folder)
+        assert "fresh.tmp" in left and "old.tmp" not in left
+        os.unlink(folder / "fresh.tmp")
         assert len(os.listdir(folder)) == 1
         # what is left still gives jax.jit's results
         for a, b in zip(program(4)(u, w), jax.jit(_scan_fn(consts[4]))(u, w)):
