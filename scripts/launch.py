@@ -21,7 +21,8 @@ Only process 0 writes outputs. Exit status: the highest of the processes' exit c
 ended by a signal counting only when no process exited with a code (a local job stops every
 process once one fails: the others would wait for it in a collective, or abort). Ctrl-C or
 SIGTERM to a local job's launcher goes to each process once (each rolls its outputs back and
-exits 130 / 143); those still running after ``GRACE_S`` are killed.
+exits 130 / 143; a SIGHUP goes on as SIGTERM); those still running after ``GRACE_S`` are
+killed.
 """
 
 from __future__ import annotations
@@ -92,11 +93,11 @@ def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float |
     def forward(signum, frame):
         if not stopped:
             stopped.append((signum, time.monotonic()))
-            for p in procs:
+            for p in procs:  # a closed terminal's SIGHUP: the processes roll back as on SIGTERM
                 if p.poll() is None:
-                    p.send_signal(signum)
+                    p.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
 
-    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         while True:
             codes = [p.poll() for p in procs]
