@@ -4,8 +4,8 @@ Gradients: six gains, so forward mode (one ``jvp`` per gain, vmapped) is several
 cheaper than reverse mode through the 1 kHz scan; ``forward_gradient`` gives it a custom VJP
 so ``jax.grad`` and optax line searches use it. The objective and the residuals are functions
 of ``stability.StableGainMap``'s unconstrained coordinates u (6,), +inf (or a constant
-residual of cost ``OUTSIDE_COST``, 1e12) where the gains fail the traced sampled-data check; ``kernels``
-compiles and caches them per problem.
+residual of cost ``OUTSIDE_COST``, 1e12) where the gains fail the traced sampled-data check;
+``kernels`` compiles and caches them per problem.
 """
 
 from __future__ import annotations
@@ -132,8 +132,8 @@ def cached(kind, problem: TuningProblem, gain_map, cfgs, min_decay_rate, build):
     plants, by identity; its static settings; the region), built once: runs on one problem
     (sweeps over weights, tests) compile once."""
     key = (kind, id(problem.plants), id(problem.model), id(problem.references),
-           id(problem.margin_plants), id(problem.omegas), problem.config, problem.risk, problem.cvar_alpha,
-           problem.min_gain_margin, problem.min_phase_margin_deg, problem.weights.error,
+           id(problem.margin_plants), id(problem.omegas), problem.config, problem.risk,
+           problem.cvar_alpha, problem.min_gain_margin, problem.min_phase_margin_deg, problem.weights.error,
            problem.n_plants, gain_map, tuple(cfgs), min_decay_rate)
     hit = _KERNELS.get(key)
     if hit is not None:
