@@ -77,28 +77,39 @@ def run_process(coordinator: str, num_processes: int, process_id: int, argv,
 def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float | None) -> int:
     """Start ``processes`` copies of this script on this host and wait for all of them."""
     coordinator = f"127.0.0.1:{_free_port()}"
-    procs = []
-    for i in range(processes):
-        cmd = [sys.executable, os.path.abspath(__file__), "--coordinator", coordinator,
-               "--num-processes", str(processes), "--process-id", str(i)]
-        if cpu_devices:
-            cmd += ["--cpu-devices", str(cpu_devices)]
-        # a session of its own: a terminal's Ctrl-C reaches the launcher only, which passes
-        # it on once (twice, a process would break off its rollback)
-        procs.append(subprocess.Popen(cmd + ["--", *argv], start_new_session=True))
-    deadline = None if timeout is None else time.monotonic() + timeout
-    timed_out = False
+    procs: list[subprocess.Popen] = []
     stopped: list[tuple[int, float]] = []  # (signal, when) of the first Ctrl-C / SIGTERM
+    signalled: set[int] = set()
+
+    def pass_on():
+        signum = stopped[0][0]
+        for p in procs:  # a closed terminal's SIGHUP: the processes roll back as on SIGTERM
+            if p.pid not in signalled and p.poll() is None:
+                signalled.add(p.pid)
+                p.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
 
     def forward(signum, frame):
         if not stopped:
             stopped.append((signum, time.monotonic()))
-            for p in procs:  # a closed terminal's SIGHUP: the processes roll back as on SIGTERM
-                if p.poll() is None:
-                    p.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
+            pass_on()
 
+    # installed before the processes start: they then begin with the default dispositions (a
+    # handler is reset at exec, an inherited "ignore", as in a background job, would stay)
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    deadline = None if timeout is None else time.monotonic() + timeout
+    timed_out = False
+    codes: list = []
     try:
+        for i in range(processes):
+            cmd = [sys.executable, os.path.abspath(__file__), "--coordinator", coordinator,
+                   "--num-processes", str(processes), "--process-id", str(i)]
+            if cpu_devices:
+                cmd += ["--cpu-devices", str(cpu_devices)]
+            # a session of its own: a terminal's Ctrl-C reaches the launcher only, which
+            # passes it on once (twice, a process would break off its rollback)
+            procs.append(subprocess.Popen(cmd + ["--", *argv], start_new_session=True))
+            if stopped:  # a signal came while the processes started
+                pass_on()
         while True:
             codes = [p.poll() for p in procs]
             if None not in codes:
@@ -125,8 +136,8 @@ def launch_local(processes: int, argv, cpu_devices: int | None, timeout: float |
     # with a code tells the cause; one a signal ended (128 + k, as in the shell) counts only
     # when none did: a process aborts by itself once another has left the job
     exited = [c for c in codes if c is not None and c > 0]
-    signalled = [128 - c for c in codes if c is not None and c < 0]
-    return max([int(timed_out)] + (exited or signalled))
+    signalled_codes = [128 - c for c in codes if c is not None and c < 0]
+    return max([int(timed_out)] + (exited or signalled_codes))
 
 
 def main(argv=None) -> int:

@@ -136,15 +136,21 @@ def test_an_interrupt_while_the_transaction_starts_leaves_no_folder(tmp_path, mo
     """Ctrl-C held while the temporary folders are made is delivered after entry's rollback:
     no temporary folder, no open transaction (the with-block and __exit__ never run)."""
     real = out_mod.remove_stale_stages
+    # Ctrl-C's own handler (an xdist worker ignores SIGINT: nothing would be held)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    monkeypatch.setattr(out_mod, "_OPEN", [])
 
     def interrupted(*a):
         signal.raise_signal(signal.SIGINT)  # held: delivered at the end of __enter__
         return real(*a)
 
     monkeypatch.setattr(out_mod, "remove_stale_stages", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        with OutputTransaction([str(tmp_path / "out.json")]):
-            raise AssertionError("the block ran")
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with OutputTransaction([str(tmp_path / "out.json")]):
+                raise AssertionError("the block ran")
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert os.listdir(tmp_path) == [] and out_mod._OPEN == []
 
 
