@@ -57,6 +57,13 @@ def _write_bag(path, storage, topics):
     return path
 
 
+def _standing_bag(path, storage, n):
+    """A bag of ``n`` joint states 1 ms apart of the robot standing at (0.8, 2.3) rad."""
+    msgs = [(T0_NS + k * 10**6, _joint_state(T0_NS + k * 10**6, [0.8, 2.3], [0.0, 0.0]))
+            for k in range(n)]
+    return _write_bag(path, storage, {"/joint_states": msgs})
+
+
 MAPPING = """\
 stamp: header
 columns:
@@ -197,9 +204,7 @@ def test_jitter_gap_and_delay(tmp_path, storage):
     ("columns: [1, 2", "malformed YAML"),
 ])
 def test_bad_mappings_one_line_nothing_written(tmp_path, capsys, text, message):
-    msgs = [(T0_NS + k * 10**6, _joint_state(T0_NS + k * 10**6, [0.8, 2.3], [0.0, 0.0]))
-            for k in range(400)]
-    bag = _write_bag(tmp_path / "bag", "mcap", {"/joint_states": msgs})
+    bag = _standing_bag(tmp_path / "bag", "mcap", 400)
     mapping = tmp_path / "map.yaml"
     mapping.write_text(text)
     out = tmp_path / "out"
@@ -214,9 +219,7 @@ def test_bad_mappings_one_line_nothing_written(tmp_path, capsys, text, message):
 def test_convert_to_a_name_without_extension_can_be_run_again(tmp_path, capsys):
     """--out NAME writes NAME.csv; a second run with --force replaces it (its outputs list the
     file it writes), and leaves a user's NAME_seg_notes.csv alone."""
-    msgs = [(T0_NS + k * 10**6, _joint_state(T0_NS + k * 10**6, [0.8, 2.3], [0.0, 0.0]))
-            for k in range(400)]
-    bag = _write_bag(tmp_path / "bag", "mcap", {"/joint_states": msgs})
+    bag = _standing_bag(tmp_path / "bag", "mcap", 400)
     mapping = tmp_path / "map.yaml"
     mapping.write_text(MAPPING)
     out = tmp_path / "run"
@@ -246,9 +249,7 @@ def test_mapping_scale_written_as_yaml_writes_it(tmp_path):
 
 
 def test_bag_without_mapping_is_refused(tmp_path, capsys):
-    msgs = [(T0_NS + k * 10**6, _joint_state(T0_NS + k * 10**6, [0.8, 2.3], [0.0, 0.0]))
-            for k in range(10)]
-    bag = _write_bag(tmp_path / "bag", "sqlite3", {"/joint_states": msgs})
+    bag = _standing_bag(tmp_path / "bag", "sqlite3", 10)
     assert cli.main(["identify", str(bag), "--out", str(tmp_path / "p.json")]) == 2
     assert "a bag needs --mapping" in capsys.readouterr().err
 

@@ -141,18 +141,23 @@ def use_compilation_cache(enabled: bool) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def _argument_strings(args):
+    """(name, value) of every string among the command-line values (list items one by one)."""
+    for key, v in vars(args).items():
+        for x in v if isinstance(v, list) else [v]:
+            if isinstance(x, str):
+                yield key, x
+
+
 def _refuse_an_output_that_is_an_input(args, outputs) -> None:
     """ValueError when an output path is also the value of another argument (``--prior
     p.json --out p.json``, a log given as --out): the run would read its own staged,
     not-yet-written output."""
     out = {os.path.abspath(str(p)) for p in outputs if p is not None}
     given: dict[str, list[str]] = {}
-    for key, v in vars(args).items():
-        if key == "command" or key.startswith("_"):
-            continue
-        for x in v if isinstance(v, list) else [v]:
-            if isinstance(x, str) and os.path.abspath(x) in out:
-                given.setdefault(os.path.abspath(x), []).append(key)
+    for key, x in _argument_strings(args):
+        if key != "command" and not key.startswith("_") and os.path.abspath(x) in out:
+            given.setdefault(os.path.abspath(x), []).append(key)
     for path, keys in given.items():
         if len(keys) > 1:
             names = " and ".join("--" + k.replace("_", "-") for k in keys)
@@ -164,12 +169,8 @@ def _given_paths(args, outputs) -> list[str]:
     """The existing paths among the command-line values, other than the outputs: what the
     command reads."""
     out = {os.path.abspath(str(p)) for p in outputs if p is not None}
-    found = []
-    for v in vars(args).values():
-        for x in v if isinstance(v, list) else [v]:
-            if isinstance(x, str) and os.path.lexists(x) and os.path.abspath(x) not in out:
-                found.append(x)
-    return found
+    return [x for _, x in _argument_strings(args)
+            if os.path.lexists(x) and os.path.abspath(x) not in out]
 
 
 def _interrupt_line(exc) -> tuple[str, int]:
