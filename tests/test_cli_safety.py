@@ -188,6 +188,8 @@ def test_log_sidecar_types_are_strict(tmp_path):
     ["identify", "{x}", "--out", "{out}"],
     ["identify", "--prior", "{x}", "{x}", "--out", "{out}"],
     ["excitation", "--params", "{x}", "--out", "{out}"],
+    ["montecarlo", "--params", "virtual", "--gains", "g.json", "--n", "4",
+     "--from-identification", "{x}", "--out", "{out}"],
 ])
 def test_folders_and_fifos_as_inputs_are_refused_without_blocking(tmp_path, capsys, alarm,
                                                                  kind, argv):

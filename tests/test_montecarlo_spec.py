@@ -323,5 +323,5 @@ def test_identification_report_reader(tmp_path, law_parts):
             read_identification_report(path)
         assert str(exc.value).startswith(str(path)) and "\n" not in str(exc.value)
     path.write_text("{")
-    with pytest.raises(ValueError, match="not an identification report JSON"):
+    with pytest.raises(ValueError, match="malformed JSON"):
         read_identification_report(path)

@@ -78,6 +78,30 @@ def test_report_of_a_missing_folder_is_one_line(tmp_path, capsys):
     assert "\n" not in err
 
 
+def test_report_leaves_out_fifos_without_blocking(tmp_path):
+    import os
+    import signal
+
+    def on_alarm(signum, frame):
+        raise TimeoutError("blocked on a FIFO")
+
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "montecarlo.json").write_text(json.dumps({"n": 4}))
+    for name in ("notes.json", "log.csv", "log.json"):  # a summary, a log and its sidecar
+        os.mkfifo(d / name)
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.alarm(20)
+    try:
+        assert cli.main(["report", str(d)]) == 0
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    text = (d / "report.html").read_text()
+    assert "notes.json: not a regular file, left out" in text
+    assert "log.csv: not a regular file, left out" in text
+
+
 def test_animation_draws_the_model():
     p = FiveBarParams.virtual_robot()
     from fivebar_jax.model import kinematics as kin

@@ -6,11 +6,11 @@ leave-one-out spread, and the drive latency's interval. docs/formats.md lists th
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import numpy as np
 
+from fivebar_jax.io.files import load_json_input
 from fivebar_jax.model.standard_vector import N_PARAMS, PARAM_NAMES
 from fivebar_jax.studies.identified import IdentifiedLaw, identified_law
 
@@ -60,13 +60,7 @@ def _is_numeric(v) -> bool:
 
 def read_identification_report(path) -> IdentificationReport:
     """The report at ``path``; ValueError (one line) naming what is missing or malformed."""
-    try:
-        with open(path) as f:
-            doc = json.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not an identification report JSON ({exc})") from None
+    doc, _ = load_json_input(path)  # a regular file (a FIFO would block), valid JSON
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: not an identification report JSON (not an object)")
     for key in ("method", "readable_parameters", "base_combinations", "identifiability"):

@@ -198,6 +198,9 @@ def collect_run(run_dir) -> dict:
             rel = os.path.relpath(path, run_dir)
             if name.startswith(".") or name.startswith("report"):
                 continue
+            if not os.path.isfile(path):  # a FIFO would block every read below
+                warnings.append(f"{rel}: not a regular file, left out")
+                continue
             if name.endswith(".png"):
                 figures_by_dir.setdefault(folder, []).append(path)
                 continue
@@ -251,7 +254,7 @@ def find_motion(run_dir):
     for folder, dirs, names in os.walk(run_dir):
         dirs[:] = sorted(d for d in dirs if d != "rt-build" and not d.startswith("."))
         for name in sorted(names):
-            if name.endswith(".csv"):
+            if name.endswith(".csv") and os.path.isfile(os.path.join(folder, name)):
                 rank = 0 if name == "run.csv" else 1 if name == "log.csv" else 2
                 candidates.append((rank, os.path.join(folder, name)))
     for _, path in sorted(candidates):
@@ -279,6 +282,7 @@ def _read_csv(path):
 def params_for(run_dir, log_path):
     """(FiveBarParams, where from) to draw the robot: an identified params.json in the run,
     else the log's sidecar (plant_params / model_params), else the paper's robot."""
+    from fivebar_jax.io.files import load_json_input
     from fivebar_jax.io.params_json import load_params, params_from_dict
     from fivebar_jax.model.params import FiveBarParams
 
@@ -295,8 +299,7 @@ def params_for(run_dir, log_path):
     if log_path:
         side = os.path.splitext(log_path)[0] + ".json"
         try:
-            with open(side) as f:
-                meta = json.load(f)
+            meta, _ = load_json_input(side)  # a regular file only: a FIFO would block
             for key in ("plant_params", "model_params"):
                 if isinstance(meta.get(key), dict):
                     return params_from_dict(meta[key]), f"{os.path.relpath(side, run_dir)} " \
