@@ -16,6 +16,7 @@ from fivebar_jax.control import ctc as ctl
 from fivebar_jax.studies import montecarlo as mc
 from fivebar_jax.control import stability as st
 from fivebar_jax.studies import tuning as tu
+from fivebar_jax.studies.tuning.region import MarginCheck
 from fivebar_jax.model.friction import friction_torque
 from fivebar_jax.model.params import FiveBarParams
 
@@ -286,11 +287,48 @@ def test_fivebar_sweep_cli(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert 1 <= len(summary["pareto_front"]) <= 2
     tuned = {t["effort_weight"]: t for t in summary["tuned"]}
-    # the effort weight moves the optimum along the front: tracking is given up for effort
-    # (the evaluation circles' torque RMS is not monotone in it: it is mostly feedforward)
-    assert tuned[100.0]["rms_error_rad"] > tuned[0.0]["rms_error_rad"]
+    # each run lowers its own cost, and the effort weight moves the optimum (which way the
+    # evaluation's error and torque go is not fixed: the torque is mostly feedforward, and
+    # the margins bound both runs' gains)
+    assert all(t["loss"] < t["initial_loss"] for t in tuned.values())
+    assert not np.allclose(tuned[100.0]["kv"], tuned[0.0]["kv"], rtol=0.01)
     for name in ("error_vs_speed.png", "pareto.png", "tuning.csv"):
         assert (out / name).stat().st_size > 0
+    # the virtual robot's drive was not measured: every tuned set keeps its margins on the
+    # conservative drive ranges, as `fivebar tune`'s gains do (checked here on drives drawn
+    # with another seed than the sweep's)
+    assert summary["tuning"]["drive"] == "auto" and summary["tuning"]["margin_plants"] == 33
+    config, p = ctl.ControllerConfig(), FiveBarParams.virtual_robot()
+    train = tu.paper_circles(p, list(PERIODS), DURATION, ramp=RAMP)
+    drives = tu.linearised_drives(p, p, train, tu.drive_ranges(p, None, "auto", config), 8,
+                                  seed=1)
+    check = MarginCheck(tuple(tuple(d) for d in drives), config)
+    for t in summary["tuned"]:
+        assert t["constraints_met"], t["name"]
+        assert t["min_gain_margin"] >= 2.0 and t["min_phase_margin_deg"] >= 40.0, t
+        report = check.report(ctl.Gains.from_dict(t))
+        assert min(report["gain_margin"]) > 1.5 and min(report["phase_margin_deg"]) > 30, \
+            (t["name"], report)
+
+
+def test_sweep_tunes_the_problem_fivebar_tune_solves(tmp_path):
+    """One tuning run of a sweep gives the gains `fivebar tune` gives at the same settings
+    (encoder phases, drive margins, weights, start): both tune one problem."""
+    settings = ["--duration", "0.4", "--ramp", "0.2", "--steps", "2", "--encoder-phases",
+                "2", "--margin-samples", "3", "--integrator", "euler"]
+    assert cli.main(["sweep", "--params", "virtual", "--out", str(tmp_path / "sweep"),
+                     "--train-periods", "4", "--periods", "4", "--eval-duration", "0.4",
+                     "--effort-weights", "0.1", *settings]) == 0
+    assert cli.main(["tune", "--params", "virtual", "--out", str(tmp_path / "g.json"),
+                     "--periods", "4", "--eval-duration", "0.4", "--w-effort", "0.1",
+                     *settings]) == 0
+    swept = json.loads((tmp_path / "sweep" / "summary.json").read_text())["tuned"]
+    tuned = json.loads((tmp_path / "g.json").read_text())
+    assert len(swept) == 1
+    for key in ("kp", "kv", "ki"):
+        np.testing.assert_allclose(swept[0][key], tuned[key], rtol=1e-9)
+    assert swept[0]["min_phase_margin_deg"] == pytest.approx(min(
+        tuned["margins"]["phase_margin_deg"]), rel=1e-9)
 
 
 def test_encoder_phases_shift_theta_by_fractions_of_a_count():
@@ -309,3 +347,4 @@ def test_encoder_phases_shift_theta_by_fractions_of_a_count():
     np.testing.assert_array_equal(one[0], refs[0])
     with pytest.raises(ValueError, match="phases"):
         tu.encoder_phases(refs, q, 0)
+

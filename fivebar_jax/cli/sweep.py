@@ -5,7 +5,9 @@
                   [--effort-weights ...] [--inits ...] [--steps N]
 
 1. Tuning sweep: ``tune_gains`` for every (initial gains, effort weight) pair on the circle
-   training set (the first diameter and centre, the periods given).
+   training set (the first diameter and centre, the periods given), on the problem
+   ``fivebar tune`` solves: the cost over --encoder-phases phases of the encoder grid, the
+   margins kept on the drives of --drive (``drive_safety_options``), no saturated tick.
 2. Evaluation sweep: every gain set (the given --gains, the paper's hardware gains, each tuned
    set) on every circle of periods x diameters x centres, all circles of one gain set in one
    batched call.
@@ -19,6 +21,7 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+from fivebar_jax.cli.drive_safety_options import add_drive_safety_arguments, margin_drives
 from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 BUILTIN_INITS = ("paper-hardware", "paper-simulation")
@@ -54,6 +57,7 @@ def add_arguments(p):
     p.add_argument("--eval-duration", type=float, default=7.0, help="evaluation horizon [s]")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
     add_controller_arguments(p, RUNTIME_DEFAULTS)
+    add_drive_safety_arguments(p)
     p.add_argument("--integrator", choices=("rk4", "euler"), default="rk4",
                    help="plant integrator (default %(default)s)")
 
@@ -127,12 +131,17 @@ def run(args) -> int:
         trajs, infos = load_files(args.trajectory, model_p, config.rate_hz)
         train = stack_references(trajs)
         file_refs = [(os.path.basename(i["path"]), t) for i, t in zip(infos, trajs)]
+    train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
+    _, drives = margin_drives(args, plant_p, model_p, train, config)
     gain_sets = [("paper-hardware", Gains.paper_hardware())]
     gain_sets += [(os.path.basename(g), read_gains_json(g)[0]) for g in args.gains]
     inits = [(spec, _init_gains(spec)) for spec in args.inits]  # bad files fail before tuning
     result = run_sweep(plant_p, model_p, train, config, gain_sets, inits, args.effort_weights,
                        args.diameters, centers, args.periods, args.eval_duration, args.ramp,
-                       file_refs, args.steps, args.optimizer, args.integrator)
+                       file_refs, args.steps, args.optimizer, args.integrator,
+                       margin_drives=drives, min_gain_margin=args.min_gain_margin,
+                       min_phase_margin_deg=args.min_phase_margin,
+                       allow_saturation=args.allow_saturation)
     rows, tuned, gain_sets = result["rows"], result["tuned"], result["gain_sets"]
 
     os.makedirs(args.out, exist_ok=True)
@@ -146,13 +155,22 @@ def run(args) -> int:
         files.append(plot_pareto(os.path.join(args.out, "pareto.png"), tuned, front))
     write_summary(os.path.join(args.out, "summary.json"), {
         "rows": rows, "tuned": tuned, "pareto_front": [tuned[i]["name"] for i in front],
-        "files": files, "controller": config.to_dict()})
+        "files": files, "controller": config.to_dict(),
+        "tuning": {"encoder_phases": args.encoder_phases, "drive": args.drive,
+                   "margin_plants": len(drives), "min_gain_margin": args.min_gain_margin,
+                   "min_phase_margin_deg": args.min_phase_margin,
+                   "allow_saturation": args.allow_saturation}})
     width = max(len(n) for n, _ in gain_sets)
     print(f"{'gains':<{width}}  " + "  ".join(f"T={T:g}s" for T in args.periods))
     for name, _ in gain_sets:
         mine = [r for r in rows if r["gains"] == name and r["diameter_m"] == args.diameters[0]
                 and (r["center_x_m"], r["center_y_m"]) == centers[0]]
         print(f"{name:<{width}}  " + "  ".join(f"{r['rms_error_rad']:.2e}" for r in mine))
-    print(f"(RMS joint error [rad], d = {args.diameters[0] * 1e3:g} mm, centre {centers[0]}); "
-          f"wrote {final_path(args.out)}/")
+    print(f"(RMS joint error [rad], d = {args.diameters[0] * 1e3:g} mm, centre {centers[0]})")
+    for t in tuned:
+        if not t["constraints_met"]:
+            print(f"warning: {t['name']}: no iterate met the constraints (margins on "
+                  f"{len(drives)} plants' loops, no saturation); do not load these gains "
+                  "before checking the margins")
+    print(f"wrote {final_path(args.out)}/")
     return 0

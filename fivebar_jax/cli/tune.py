@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 
 from fivebar_jax.cli.controller_options import RUNTIME_DEFAULTS, add_controller_arguments
+from fivebar_jax.cli.drive_safety_options import add_drive_safety_arguments, margin_drives
 from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 DEFAULT_PERIODS = (3.0, 4.0, 5.0, 6.0)
@@ -43,10 +44,6 @@ def add_arguments(p):
                         + FILE_HELP)
     p.add_argument("--holdout-trajectory", nargs="+", default=[], metavar="FILE",
                    help="trajectory files only evaluated (before/after), not tuned on")
-    p.add_argument("--encoder-phases", type=int, default=4,
-                   help="average the cost over this many sub-count offsets of the encoder "
-                        "grid (smooths the cost's quantisation roughness; costs that many "
-                        "times the rollouts; default %(default)s)")
     p.add_argument("--duration", type=float, default=None,
                    help="horizon of each training rollout [s] (default 3 for circles, the "
                         "whole file for --trajectory)")
@@ -58,6 +55,7 @@ def add_arguments(p):
     p.add_argument("--center", type=float, nargs=2, default=(0.0775, 0.350),
                    metavar=("X", "Y"), help="circle centre [m]")
     add_controller_arguments(p, RUNTIME_DEFAULTS)
+    add_drive_safety_arguments(p)
     p.add_argument("--init", help="gains JSON to start from (default: the paper's hardware "
                    "gains Kp=100, Kv=500, Ki=10)")
     for name in ("kp", "kv", "ki"):
@@ -85,21 +83,6 @@ def add_arguments(p):
     p.add_argument("--error", choices=("joint", "end_effector"), default="joint",
                    help="tracking error of the joints or the end effector's path "
                         "(default %(default)s)")
-    p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
-                   help="drive effects the gains must be safe for: 'conservative' ranges "
-                        "(latency up to half a tick, current loop up to 0.2 ms, a gearhead "
-                        "of 2,000-10,000 N m/rad with up to 0.2 deg backlash), 'given' (the "
-                        "params' drive section only), 'auto' (default: conservative when the "
-                        "params have no drive section, i.e. the drive was not measured)")
-    p.add_argument("--margin-samples", type=int, default=32,
-                   help="plants drawn from the ranges whose linearised loops must keep the "
-                        "margins (besides the nominal one; default %(default)s)")
-    p.add_argument("--min-gain-margin", type=float, default=2.0,
-                   help="smallest gain margin of every joint loop (default %(default)s)")
-    p.add_argument("--min-phase-margin", type=float, default=40.0,
-                   help="smallest phase margin [deg] (default %(default)s)")
-    p.add_argument("--allow-saturation", action="store_true",
-                   help="accept gains that saturate the motors on the training set")
     p.add_argument("--samples", type=int, default=0,
                    help="robust tuning: plants sampled around --params in the rollouts "
                         "(0: the nominal plant only; the margins use --margin-samples)")
@@ -214,21 +197,17 @@ def run(args) -> int:
     if args.risk != "mean" and optimizer == "gauss-newton":
         raise ValueError(f"--risk {args.risk} needs --optimizer adam or lbfgs (Gauss-Newton "
                          "minimises a mean of squares)")
-    if args.margin_samples < 0:
-        raise ValueError("--margin-samples must be >= 0")
     train, evaluation, labels, trajectories = _references(args, model_p, config)
     train = tu.encoder_phases(train, model_p.actuators.encoder_resolution, args.encoder_phases)
-    uncertainty = read_uncertainty(args.uncertainty)
-    uncertainty = tu.drive_ranges(plant_p, uncertainty, args.drive, config)
-    margin_drives = tu.linearised_drives(plant_p, model_p, train, uncertainty,
-                                         args.margin_samples, args.seed)
+    uncertainty, drives = margin_drives(args, plant_p, model_p, train, config,
+                                        read_uncertainty(args.uncertainty), args.seed)
 
     gains, report = tu.tune_gains(
         plant_p, model_p, train, config=config, weights=weights, bounds=bounds, init=init,
         steps=args.steps, optimizer=optimizer, learning_rate=args.lr,
         uncertainty=uncertainty, n_samples=args.samples, risk=args.risk,
         cvar_alpha=args.cvar_alpha, seed=args.seed, min_decay_rate=min_decay,
-        integrator=args.integrator, substeps=args.substeps, margin_drives=margin_drives,
+        integrator=args.integrator, substeps=args.substeps, margin_drives=drives,
         min_gain_margin=args.min_gain_margin, min_phase_margin_deg=args.min_phase_margin,
         allow_saturation=args.allow_saturation)
     if not distributed.is_main_process():  # one job of several processes: process 0 writes

@@ -1,7 +1,9 @@
 """Gain sweeps: tuning against its loss weights, and gain sets against trajectories.
 
 1. Tuning sweep: ``tune_gains`` for every (initial gains, effort weight) pair on one training
-   set (one problem: its kernels compile once, only the weights change).
+   set (one problem, its margin plants included: its kernels compile once, only the weights
+   change). Each run keeps the margins on the linearised drives it is given, as
+   ``fivebar tune`` does.
 2. Evaluation sweep: every gain set (the given ones, then each tuned set) on every circle of
    diameters x centres x periods, all circles of one gain set in one batched call, and on
    each trajectory file.
@@ -20,6 +22,7 @@ import numpy as np
 from fivebar_jax.control import ctc as ctl
 from fivebar_jax.model.params import FiveBarParams
 from fivebar_jax.progress import progress
+from fivebar_jax.studies import montecarlo as mc
 from fivebar_jax.studies import tuning as tu
 
 
@@ -48,7 +51,9 @@ def run_sweep(plant_params: FiveBarParams, model_params: FiveBarParams, train,
               config: ctl.ControllerConfig, gain_sets: list, inits: list,
               effort_weights, diameters, centers, periods, eval_duration: float,
               ramp: float = 1.0, file_references: list = (), steps: int = 8,
-              optimizer: str = "gauss-newton", integrator: str = "rk4") -> dict:
+              optimizer: str = "gauss-newton", integrator: str = "rk4",
+              margin_drives: list | None = None, min_gain_margin: float = 2.0,
+              min_phase_margin_deg: float = 40.0, allow_saturation: bool = False) -> dict:
     """The tuning sweep and the evaluation sweep (see the module docstring).
 
     train: the tuning sweep's references (theta, omega, alpha), each (B, T, 2); gain_sets:
@@ -56,27 +61,42 @@ def run_sweep(plant_params: FiveBarParams, model_params: FiveBarParams, train,
     the tuning sweep; effort_weights: its effort weights (tracking weight 1); diameters [m],
     centers ((x, y) [m]) and periods [s]: the evaluation circles, each ``eval_duration`` [s]
     with a ``ramp`` [s] speed-up; file_references: (label, ``Trajectory``) pairs evaluated
-    too.
+    too. margin_drives: the linearised joint drives (``tuning.linearised_drives``) on which
+    every tuning run keeps min_gain_margin and min_phase_margin_deg [deg] (default: the
+    nominal plant's alone, as ``tune_gains``); allow_saturation as ``tune_gains``.
 
     Returns {"rows": one dict per gain set x reference (``sweep.csv``), "tuned": one dict per
     tuning run, "gain_sets": every (name, gains) evaluated, "pareto_front": indices into
     "tuned"}.
     """
-    base = tu.make_problem(plant_params, model_params, train, config, integrator=integrator)
+    if margin_drives is None:
+        margin_drives = tu.linearised_drives(plant_params, model_params, train,
+                                             mc.Uncertainty(), 0)
+    # the margin plants are made once here: tune_gains would make new arrays for each run,
+    # and with them new kernels
+    base = tu.make_problem(plant_params, model_params, train, config, integrator=integrator,
+                           margin_drives=margin_drives, min_gain_margin=min_gain_margin,
+                           min_phase_margin_deg=min_phase_margin_deg)
     gain_sets = list(gain_sets)
     tuned = []
     runs = list(itertools.product(inits, effort_weights))
     for (init_label, init), w_eff in progress(runs, desc="sweep: tuning", unit="run"):
         problem = base.replace(weights=tu.LossWeights(effort=w_eff))
         gains, rep = tu.tune_gains(plant_params, model_params, problem=problem, init=init,
-                                   steps=steps, optimizer=optimizer,
-                                   show_progress=False)
+                                   steps=steps, optimizer=optimizer, show_progress=False,
+                                   margin_drives=margin_drives,
+                                   min_gain_margin=min_gain_margin,
+                                   min_phase_margin_deg=min_phase_margin_deg,
+                                   allow_saturation=allow_saturation)
         name = f"tuned[{os.path.basename(init_label)}, w_effort={w_eff:g}]"
         gain_sets.append((name, gains))
         tuned.append({"name": name, "init": init_label, "effort_weight": w_eff,
                       "loss": rep["loss"], "initial_loss": rep["initial_loss"],
                       **{k: v for k, v in gains.to_dict().items()},
-                      "spectral_radius": max(rep["stability"]["spectral_radius"])})
+                      "spectral_radius": max(rep["stability"]["spectral_radius"]),
+                      "constraints_met": rep["constraints_met"],
+                      "min_gain_margin": min(rep["margins"]["gain_margin"]),
+                      "min_phase_margin_deg": min(rep["margins"]["phase_margin_deg"])})
 
     circles = list(itertools.product(diameters, centers, periods))
     refs = [tu.paper_circles(model_params, [T], eval_duration, config.rate_hz, center=c,
