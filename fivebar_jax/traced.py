@@ -107,15 +107,18 @@ class persistent_jit:
         self._jit = jax.jit(fn)
         self._constants = constants
         self._digest = None
-        self._programs = {}  # argument signature -> callable
+        self._programs = {}  # (argument signature, environment) -> callable
 
     def __call__(self, *args):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return self._jit(*args)  # inside a transformation (grad, jvp, vmap): plain jit
         sig = _signature(args)
-        call = self._programs.get(sig)
+        # the config options too: a program traced at one matmul precision (or x64 setting)
+        # must not serve a call at another in this process either
+        key = (sig, _environment())
+        call = self._programs.get(key)
         if call is None:
-            call = self._programs[sig] = self._program(args, sig)
+            call = self._programs[key] = self._program(args, sig)
         return call(*args)
 
     def _program(self, args, sig):

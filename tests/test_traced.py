@@ -111,3 +111,19 @@ def test_the_folder_keeps_the_recently_used_programs_within_its_bound(tmp_path, 
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_another_matmul_precision_in_the_same_process_is_another_program(tmp_path):
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        a = np.linspace(0.1, 1.0, 16).reshape(4, 4)
+        f = traced.persistent_jit(lambda x: x @ a, a)
+        x = jnp.eye(4)
+        f(x)
+        with jax.default_matmul_precision("highest"):
+            f(x)
+        f(x)  # the default again: the first program
+        assert len(os.listdir(tmp_path / traced.FOLDER)) == 2
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -348,3 +348,38 @@ def test_encoder_phases_shift_theta_by_fractions_of_a_count():
     with pytest.raises(ValueError, match="phases"):
         tu.encoder_phases(refs, q, 0)
 
+
+def test_kernel_cache_keeps_the_most_recently_used_problems():
+    import importlib
+    import types
+
+    # the module (the package's name "kernels" is its function of the same name)
+    kernels = importlib.import_module("fivebar_jax.studies.tuning.kernels")
+
+    def problem(i):
+        return types.SimpleNamespace(plants=object(), model=object(), references=object(),
+                                     margin_plants=None, omegas=None, config=i, risk="mean",
+                                     cvar_alpha=0.8, min_gain_margin=2.0,
+                                     min_phase_margin_deg=40.0,
+                                     weights=types.SimpleNamespace(error="joint"), n_plants=1)
+
+    built = []
+
+    def get(p):
+        return kernels.cached("lru test", p, None, (), 0.01,
+                              lambda: built.append(p.config) or p.config)
+
+    saved = dict(kernels._KERNELS)
+    kernels._KERNELS.clear()
+    try:
+        first, *others = [problem(i) for i in range(9)]
+        for p in [first, *others[:7]]:
+            get(p)
+        assert get(first) == 0 and built.count(0) == 1  # a hit: used again
+        get(others[7])  # the ninth evicts the least recently used: others[0], not first
+        assert get(first) == 0 and built.count(0) == 1
+        get(others[0])
+        assert built.count(1) == 2
+    finally:
+        kernels._KERNELS.clear()
+        kernels._KERNELS.update(saved)

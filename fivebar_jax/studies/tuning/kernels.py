@@ -135,11 +135,12 @@ def cached(kind, problem: TuningProblem, gain_map, cfgs, min_decay_rate, build):
            id(problem.margin_plants), id(problem.omegas), problem.config, problem.risk,
            problem.cvar_alpha, problem.min_gain_margin, problem.min_phase_margin_deg, problem.weights.error,
            problem.n_plants, gain_map, tuple(cfgs), min_decay_rate)
-    hit = _KERNELS.get(key)
+    hit = _KERNELS.pop(key, None)
     if hit is not None:
+        _KERNELS[key] = hit  # the most recently used last
         return hit[1]
     k = build()
-    if len(_KERNELS) >= 8:  # keep the most recent problems (and their constants) alive
+    if len(_KERNELS) >= 8:  # keep the most recently used problems (and their constants)
         _KERNELS.pop(next(iter(_KERNELS)))
     # the entry holds the problem, so the ids in the key cannot be reused while cached
     _KERNELS[key] = (problem, k)
