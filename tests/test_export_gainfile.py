@@ -278,6 +278,20 @@ def test_fivebar_export_refuses_bad_gains_and_writes_nothing(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["gains.json", "params.json"]
 
 
+def test_fivebar_export_refuses_gains_that_did_not_meet_the_tuning_constraints(tmp_path,
+                                                                                capsys):
+    params, gains = _write_inputs(tmp_path, {"kp": [100.0, 100.0], "kv": [500.0, 500.0],
+                                             "ki": [10.0, 10.0], "constraints_met": False})
+    out = tmp_path / "o" / "g.toml"
+    argv = ["export", "--params", str(params), "--gains", str(gains), "--out", str(out)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fivebar export: error:") and "constraints_met false" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
+    assert cli.main(argv + ["--allow-unmet-constraints"]) == 0  # the user checked them
+    assert gfm.read_gain_file(out).gains.to_dict()["kp"] == [100.0, 100.0]
+
+
 @pytest.mark.parametrize("options, gains_doc, code", [
     (["--rate", "100"], {}, "FB_ERR_RATE_MISMATCH"),  # tuned (by default) for 1 kHz
     (["--no-saturate"], {}, "FB_ERR_SATURATION_OFF"),

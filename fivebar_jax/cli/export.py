@@ -54,6 +54,10 @@ def add_arguments(p):
                         f"{default_limits()['singularity_margin']:g})")
     p.add_argument("--robot-name", default="fivebar",
                    help="the robot's name in the file's identity (fivebar-rt --robot checks it)")
+    p.add_argument("--allow-unmet-constraints", action="store_true",
+                   help="export gains whose JSON records constraints_met false (`fivebar tune` "
+                        "found no iterate keeping the margins without saturating); refused "
+                        "without it")
 
 
 def outputs(args):
@@ -94,6 +98,10 @@ def run(args) -> int:
     from fivebar_jax.io.summary_json import write_summary
 
     gains, gains_doc, gains_bytes = load_gains_and_bytes(args.gains)
+    if gains_doc.get("constraints_met") is False and not args.allow_unmet_constraints:
+        raise ValueError(f"{args.gains}: records constraints_met false (no tuning iterate kept "
+                         "the margins on the drives without saturating); tune again, or "
+                         "give --allow-unmet-constraints after checking its margins")
     spec = args.params or tuned_params_spec(gains_doc)
     if spec is None:
         raise ValueError(f"{args.gains} records no params; give --params")
