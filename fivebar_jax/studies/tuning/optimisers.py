@@ -81,7 +81,13 @@ def tune_gains(plant_params: FiveBarParams, model_params: FiveBarParams, referen
     ``control.margins``), and (unless allow_saturation) no saturated tick on the training
     rollouts; the cost penalises gain and phase margins below those bounds
     (``cost.margin_residuals``) to keep the iterates there. Initial
-    gains that break the margins are replaced (``slowed_to_margins``) first.
+    gains that break the margins are replaced (``slowed_to_margins``) first. The defaults
+    (no ``margin_samples``, ``uncertainty`` without drive ranges) hold the margins on the
+    params' own drive only: for a drive nothing was measured of, pass the drives
+    ``fivebar tune`` and ``fivebar sweep`` use, ``linearised_drives(plant, model, refs,
+    drive_ranges(plant, uncertainty, "auto", config), 32)``
+    (``benchmarks/bench_sweep_real_drive.py`` shows what the rigid loop's margins alone give
+    on a real drive).
 
     Returns (gains, report). The gains are the best evaluated iterate that passes both the
     in-jit and the host eigenvalue checks of the sampled-data loop (for the config, and with
