@@ -44,10 +44,11 @@ def test_montecarlo_over_2_and_4_processes_equals_one_process(tmp_path):
     gains.write_text(json.dumps({**ctl.Gains.paper_hardware().to_dict(),
                                  "controller": ctl.ControllerConfig().to_dict()}))
     # a random extra tick of delay takes the general rollout path; 10 rollouts in chunks of 4:
-    # several chunks, the last one padded
+    # several chunks, the last one padded; rigid plants (--drive given), which compile faster
+    # than the drive's
     study = ["--params", "virtual", "--gains", str(gains), "--n", "10", "--duration", "0.1",
              "--chunk", "4", "--traces", "0", "--integrator", "euler", "--seed", "5",
-             "--delay-probability", "0.5"]
+             "--delay-probability", "0.5", "--drive", "given"]
 
     def launch(processes, cpu_devices):
         out = tmp_path / f"p{processes}x{cpu_devices}"
@@ -196,7 +197,8 @@ def test_ctrl_c_to_the_launcher_rolls_every_process_back(tmp_path):
     out = tmp_path / "mc"
     cmd = [sys.executable, str(LAUNCHER), "--processes", "2", "--timeout", "600", "--",
            "montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "200000",
-           "--duration", "5", "--traces", "0", "--integrator", "euler", "--out", str(out)]
+           "--duration", "5", "--traces", "0", "--integrator", "euler", "--drive", "given",
+           "--out", str(out)]
     env = dict(os.environ, FIVEBAR_PROGRESS="1")  # the bar says when the rollouts run
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)

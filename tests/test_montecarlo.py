@@ -212,6 +212,15 @@ def test_fivebar_montecarlo_cli(tmp_path):
     assert summary["stability"]["sampled_data_stable"]
     assert (out / "histograms.png").stat().st_size > 0
     assert (out / "envelope.png").stat().st_size > 0
+    # the virtual robot's params have no drive section: by default (--drive auto) the plants
+    # cover the conservative drive ranges, as `fivebar tune`'s gains do; --drive given: none
+    unc = summary["settings"]["uncertainty"]
+    assert unc["stiffness"] == [2000.0, 10000.0] and unc["backlash"][1] > 0
+    assert cli.main(["montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "4",
+                     "--duration", "0.1", "--out", str(tmp_path / "given"), "--traces", "0",
+                     "--integrator", "euler", "--drive", "given"]) == 0
+    given = json.loads((tmp_path / "given" / "summary.json").read_text())
+    assert given["settings"]["uncertainty"]["stiffness"] is None
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"kp": [100, 100], "kv": [2500, 2500], "ki": [10, 10]}))
     assert cli.main(["montecarlo", "--params", "virtual", "--gains", str(bad), "--n", "2",

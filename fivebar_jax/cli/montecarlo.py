@@ -57,10 +57,12 @@ def add_arguments(p):
                    help="encoder noise standard deviation [counts] (overrides the JSON)")
     p.add_argument("--delay-probability", type=float, default=None,
                    help="probability of one extra tick of actuation delay (overrides the JSON)")
-    p.add_argument("--drive", choices=("given", "conservative"), default="given",
-                   help="drive effects of the sampled plants: the params' drive section "
-                        "(default) or the conservative ranges `fivebar tune` is safe for "
-                        "(latency, current loop, a compliant backlashed gear)")
+    p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
+                   help="drive effects of the sampled plants: 'given' (the params' drive "
+                        "section), 'conservative' (the ranges `fivebar tune` is safe for: "
+                        "latency, current loop, a compliant backlashed gear), 'auto' "
+                        "(default: conservative when the params have no drive section, i.e. "
+                        "the drive was not measured, as `fivebar tune`)")
     p.add_argument("--chunk", type=int, default=None,
                    help="rollouts per batch (memory bound; default 8192 without encoder noise "
                         "or random delay, else 512)")
@@ -126,10 +128,10 @@ def _worst_cases_json(cases) -> list:
     return rows
 
 
-def _uncertainty(args, config, report):
+def _uncertainty(args, config, report, plant_params):
     """The Uncertainty of the command line: the JSON, the options over it, and with an
     identification report its law's defaults (no relative widths, the kinematic tolerances,
-    the identified latency), then the conservative drive if asked."""
+    the identified latency), then the drive ranges of --drive (``drive_ranges``)."""
     import dataclasses
 
     from fivebar_jax.io.uncertainty_json import read_uncertainty
@@ -146,9 +148,9 @@ def _uncertainty(args, config, report):
         unc = unc.with_kinematic_tolerances()
         if report.latency_ci95 is not None and unc.latency is None:
             unc = dataclasses.replace(unc, latency=report.latency_ci95)
-    if args.drive == "conservative":
-        unc = unc.conservative_drive(config.dt)
-    return unc
+    from fivebar_jax.studies.montecarlo import drive_ranges
+
+    return drive_ranges(plant_params, unc, args.drive, config)
 
 
 def run(args) -> int:
@@ -203,7 +205,7 @@ def run(args) -> int:
     gains, doc = read_gains_json(args.gains)
     config = recorded_controller(doc)
     check_gains(gains, config)
-    unc = _uncertainty(args, config, report_id)
+    unc = _uncertainty(args, config, report_id, plant_p)
     reference, trajectory_info = None, None
     if args.trajectory:
         from fivebar_jax.cli.trajectory_options import load_files

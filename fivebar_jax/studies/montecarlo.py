@@ -186,6 +186,25 @@ class Uncertainty:
 # The kinematic tolerances a robot's build is assumed to hold when none are given (half-widths
 # of uniform errors): machined links and base to +-0.1 mm and +-0.2 mm (ISO 2768-m is +-0.2 mm
 # over 120-400 mm), encoders homed to +-0.5 mrad (+-0.03 deg) of the links' zero.
+DRIVE_MODES = ("auto", "conservative", "given")
+
+
+def drive_ranges(plant_params: FiveBarParams, uncertainty: Uncertainty | None, mode: str,
+                 config: ctl.ControllerConfig) -> Uncertainty:
+    """The uncertainty a study of real drives covers (tuning, Monte Carlo): ``uncertainty``
+    (default ``Uncertainty()``) with ``conservative_drive`` ranges filled in when mode is
+    "conservative", or "auto" and the params have the ideal drive (nothing was measured of
+    it); "given": as it is."""
+    from fivebar_jax.model.drive import is_ideal
+
+    if mode not in DRIVE_MODES:
+        raise ValueError(f"drive mode must be one of {DRIVE_MODES}, got {mode!r}")
+    unc = Uncertainty() if uncertainty is None else uncertainty
+    if mode == "conservative" or (mode == "auto" and is_ideal(plant_params.drive)):
+        return unc.conservative_drive(config.dt)
+    return unc
+
+
 KINEMATIC_TOLERANCES = {"link_length": 1e-4, "base_distance": 2e-4, "encoder_offset": 5e-4}
 # Upper bounds of the tolerances (exclusive): beyond them a "tolerance" is a different robot.
 KINEMATIC_LIMITS = {"link_length": 0.01, "base_distance": 0.01, "encoder_offset": 0.1}

@@ -3,7 +3,8 @@
 One job a module, each importing only the ones above it in this list:
 
 - ``problem``: ``LossWeights``, ``TuningProblem``, ``make_problem``, the paper's circles and
-  their encoder phases, the drive ranges and linearised drives of the margin check;
+  their encoder phases, the linearised drives of the margin check (their ranges,
+  ``drive_ranges``, are ``studies.montecarlo``'s);
 - ``cost``: the rollouts' residuals, the cost terms, CVaR, the loop margins and their penalty,
   ``closed_loop_cost``;
 - ``kernels``: the objective and residuals on the stable coordinates (forward-mode gradient)
@@ -19,11 +20,11 @@ The names below are this package's interface: ``from fivebar_jax.studies import 
 ``tuning.tune_gains`` (and every other name here) reach them without naming the module.
 """
 
-from fivebar_jax.studies.tuning.problem import (DEFAULT_PERIODS, DRIVE_MODES, RISKS,
-                                                LossWeights, TuningProblem, drive_ranges,
-                                                encoder_phases, linearised_drives,
-                                                make_problem, paper_circles,
-                                                with_margin_plants)
+from fivebar_jax.studies.montecarlo import DRIVE_MODES, drive_ranges
+from fivebar_jax.studies.tuning.problem import (DEFAULT_PERIODS, RISKS, LossWeights,
+                                                TuningProblem, encoder_phases,
+                                                linearised_drives, make_problem,
+                                                paper_circles, with_margin_plants)
 from fivebar_jax.studies.tuning.cost import (MICRON, TERMS, closed_loop_cost, cost_terms,
                                              cvar, loop_margins, margin_residuals,
                                              plant_costs, residual_vector,

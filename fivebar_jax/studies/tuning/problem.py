@@ -197,24 +197,6 @@ def with_margin_plants(problem: TuningProblem, drives) -> TuningProblem:
     return problem.replace(margin_plants=jnp.asarray(responses), omegas=jnp.asarray(omegas))
 
 
-DRIVE_MODES = ("auto", "conservative", "given")
-
-
-def drive_ranges(plant_params: FiveBarParams, uncertainty: mc.Uncertainty | None, mode: str,
-                 config: ctl.ControllerConfig) -> mc.Uncertainty:
-    """The uncertainty tuning should be robust to: ``uncertainty`` (default ``Uncertainty()``)
-    with ``conservative_drive`` ranges filled in when mode is "conservative", or "auto" and
-    the params have the ideal drive (nothing was measured of it); "given": as it is."""
-    from fivebar_jax.model.drive import is_ideal
-
-    if mode not in DRIVE_MODES:
-        raise ValueError(f"drive mode must be one of {DRIVE_MODES}, got {mode!r}")
-    unc = mc.Uncertainty() if uncertainty is None else uncertainty
-    if mode == "conservative" or (mode == "auto" and is_ideal(plant_params.drive)):
-        return unc.conservative_drive(config.dt)
-    return unc
-
-
 def linearised_drives(plant_params: FiveBarParams, model_params: FiveBarParams, references,
                   uncertainty: mc.Uncertainty, n: int, seed: int = 0) -> list:
     """The linearised joint drives (``margins.joint_drives``, at the references' mean
