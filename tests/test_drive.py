@@ -210,7 +210,9 @@ def test_gradient_through_the_drive_plant_matches_finite_differences():
     traj = tr.circle(p, tr.ticks(0.15), period=4.0)
     model = p.replace(drive=drv.DriveParams.ideal())
     cfg = ctc.ControllerConfig(quantize=False)
-    plant = make_plant(p, backlash_smoothing=2e-4)
+    # two substeps a part of a tick, the tuner's: the default four make XLA's reverse pass
+    # 4x larger (a 3x longer compile) and check nothing more
+    plant = make_plant(p, backlash_smoothing=2e-4, drive_substeps=2)
 
     def loss(kp):
         g = ctc.Gains(kp=kp, kv=jnp.full(2, 60.0), ki=jnp.full(2, 100.0))
