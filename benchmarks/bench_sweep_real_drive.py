@@ -6,7 +6,7 @@ section (what ``fivebar identify`` writes when nothing was measured of the drive
 ``studies.sweep.run_sweep`` (the paper's hardware gains as the start, one effort weight) tunes
 it twice:
 - "margins on the nominal drive only": the rigid loop's margins alone, no encoder phases (what
-  ``fivebar sweep`` tuned before it shared ``fivebar tune``'s problem), saturation allowed;
+  ``fivebar sweep`` tuned before it shared ``fivebar tune``'s problem), no saturated tick;
 - "margins on the drive ranges": ``fivebar sweep``'s defaults (4 encoder phases, the margins
   kept on the nominal and 32 linearised loops drawn from the conservative drive ranges, no
   saturated tick).
@@ -54,8 +54,7 @@ def tuned_gains(model, config, steps):
                   periods=[3.0], eval_duration=2.0, steps=steps)
     nominal = sweep.run_sweep(
         model, model, train, config, [], start,
-        margin_drives=tu.linearised_drives(model, model, train, mc.Uncertainty(), 0),
-        allow_saturation=True, **common)
+        margin_drives=tu.linearised_drives(model, model, train, mc.Uncertainty(), 0), **common)
     phased = tu.encoder_phases(train, model.actuators.encoder_resolution, 4)
     ranges = tu.drive_ranges(model, None, "auto", config)
     drives = tu.linearised_drives(model, model, phased, ranges, 32, 0)

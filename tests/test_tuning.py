@@ -305,7 +305,7 @@ def test_fivebar_sweep_cli(tmp_path):
     check = MarginCheck(tuple(tuple(d) for d in drives), config)
     for t in summary["tuned"]:
         assert t["constraints_met"], t["name"]
-        assert t["min_gain_margin"] >= 2.0 and t["min_phase_margin_deg"] >= 40.0, t
+        assert t["worst_gain_margin"] >= 2.0 and t["worst_phase_margin_deg"] >= 40.0, t
         report = check.report(ctl.Gains.from_dict(t))
         assert min(report["gain_margin"]) > 1.5 and min(report["phase_margin_deg"]) > 30, \
             (t["name"], report)
@@ -327,7 +327,7 @@ def test_sweep_tunes_the_problem_fivebar_tune_solves(tmp_path):
     assert len(swept) == 1
     for key in ("kp", "kv", "ki"):
         np.testing.assert_allclose(swept[0][key], tuned[key], rtol=1e-9)
-    assert swept[0]["min_phase_margin_deg"] == pytest.approx(min(
+    assert swept[0]["worst_phase_margin_deg"] == pytest.approx(min(
         tuned["margins"]["phase_margin_deg"]), rel=1e-9)
 
 

@@ -53,7 +53,8 @@ def add_arguments(p):
                    help="tuning iterations per run (default %(default)s)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam", "lbfgs"),
                    default="gauss-newton", help="tuning optimiser (default %(default)s)")
-    p.add_argument("--duration", type=float, default=2.0, help="training horizon [s]")
+    p.add_argument("--duration", type=float, default=2.0,
+                   help="training horizon of the circles [s] (trajectory files train whole)")
     p.add_argument("--eval-duration", type=float, default=7.0, help="evaluation horizon [s]")
     p.add_argument("--ramp", type=float, default=1.0, help="circle speed ramp-up [s]")
     add_controller_arguments(p, RUNTIME_DEFAULTS)

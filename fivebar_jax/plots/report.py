@@ -301,7 +301,7 @@ def params_for(run_dir, log_path):
         try:
             meta, _ = load_json_input(side)  # a regular file only: a FIFO would block
             for key in ("plant_params", "model_params"):
-                if isinstance(meta.get(key), dict):
+                if isinstance(meta, dict) and isinstance(meta.get(key), dict):
                     return params_from_dict(meta[key]), f"{os.path.relpath(side, run_dir)} " \
                                                         f"({key})"
         except (OSError, ValueError):

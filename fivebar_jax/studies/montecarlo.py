@@ -186,6 +186,11 @@ class Uncertainty:
 # The kinematic tolerances a robot's build is assumed to hold when none are given (half-widths
 # of uniform errors): machined links and base to +-0.1 mm and +-0.2 mm (ISO 2768-m is +-0.2 mm
 # over 120-400 mm), encoders homed to +-0.5 mrad (+-0.03 deg) of the links' zero.
+KINEMATIC_TOLERANCES = {"link_length": 1e-4, "base_distance": 2e-4, "encoder_offset": 5e-4}
+# Upper bounds of the tolerances (exclusive): beyond them a "tolerance" is a different robot.
+KINEMATIC_LIMITS = {"link_length": 0.01, "base_distance": 0.01, "encoder_offset": 0.1}
+
+
 DRIVE_MODES = ("auto", "conservative", "given")
 
 
@@ -203,11 +208,6 @@ def drive_ranges(plant_params: FiveBarParams, uncertainty: Uncertainty | None, m
     if mode == "conservative" or (mode == "auto" and is_ideal(plant_params.drive)):
         return unc.conservative_drive(config.dt)
     return unc
-
-
-KINEMATIC_TOLERANCES = {"link_length": 1e-4, "base_distance": 2e-4, "encoder_offset": 5e-4}
-# Upper bounds of the tolerances (exclusive): beyond them a "tolerance" is a different robot.
-KINEMATIC_LIMITS = {"link_length": 0.01, "base_distance": 0.01, "encoder_offset": 0.1}
 
 
 def _sampled_leaves(key, nominal: FiveBarParams, unc: Uncertainty, law=None):
@@ -702,7 +702,7 @@ def run_montecarlo(plant_params: FiveBarParams, model_params: FiveBarParams, gai
                      "device_kind": devices[0].platform, "chunk_size": chunk_size,
                      "path": "fused" if fused_applies(setup) else "rollout",
                      "dtype": str(jnp.asarray(reference[0]).dtype),
-                     "controller": config.to_dict(),
+                     "controller": config.to_dict(), "drive_substeps": setup.drive_substeps,
                      "inertia_and_friction": ("identified law" if law is not None
                                               else "relative widths")},
         "statistics": statistics(samples),

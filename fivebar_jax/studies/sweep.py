@@ -95,8 +95,8 @@ def run_sweep(plant_params: FiveBarParams, model_params: FiveBarParams, train,
                       **{k: v for k, v in gains.to_dict().items()},
                       "spectral_radius": max(rep["stability"]["spectral_radius"]),
                       "constraints_met": rep["constraints_met"],
-                      "min_gain_margin": min(rep["margins"]["gain_margin"]),
-                      "min_phase_margin_deg": min(rep["margins"]["phase_margin_deg"])})
+                      "worst_gain_margin": min(rep["margins"]["gain_margin"]),
+                      "worst_phase_margin_deg": min(rep["margins"]["phase_margin_deg"])})
 
     circles = list(itertools.product(diameters, centers, periods))
     refs = [tu.paper_circles(model_params, [T], eval_duration, config.rate_hz, center=c,
