@@ -198,8 +198,10 @@ def test_ctrl_c_to_the_launcher_rolls_every_process_back(tmp_path):
     cmd = [sys.executable, str(LAUNCHER), "--processes", "2", "--timeout", "600", "--",
            "montecarlo", "--params", "virtual", "--gains", str(gains), "--n", "200000",
            "--duration", "5", "--traces", "0", "--integrator", "euler", "--drive", "given",
-           "--out", str(out)]
+           "--chunk", "1024", "--out", str(out)]
     env = dict(os.environ, FIVEBAR_PROGRESS="1")  # the bar says when the rollouts run
+    # a process takes the signal between chunks (not inside XLA's run of one): chunks of a
+    # few seconds, so the rollback comes well within the launcher's grace period
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)
     seen, deadline = "", time.monotonic() + 300
