@@ -350,8 +350,8 @@ class MonteCarloSetup:
     uncertainty: Uncertainty = static_field(Uncertainty())
     integrator: str = static_field("rk4")
     substeps: int = static_field(1)
-    # RK4 steps per part of a tick for drive plants: the tuner's two; four moved the default
-    # study's statistics by at most 0.4 % (docs/performance.md) at twice the cost
+    # RK4 steps per part of a tick for drive plants: the tuner's two (docs/performance.md
+    # compares four, at twice the cost)
     drive_substeps: int = static_field(2)
     backlash_smoothing: float = static_field(0.0)
     structure: tuple | None = static_field(None)
