@@ -233,6 +233,20 @@ def test_every_command_lists_its_outputs_and_documents_force():
         assert force and "replace outputs that exist" in force[0].help, name
 
 
+def test_every_drive_option_offers_the_studies_drive_modes():
+    import argparse
+
+    from fivebar_jax.studies.montecarlo import DRIVE_MODES
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    drives = {name: a for name, p in sub.choices.items() for a in p._actions
+              if "--drive" in a.option_strings}
+    assert set(drives) == {"tune", "sweep", "montecarlo"}
+    for name, a in drives.items():
+        assert tuple(a.choices) == DRIVE_MODES and a.default == "auto", name
+
+
 def test_an_existing_output_is_refused_unless_force(tmp_path, capsys):
     out = tmp_path / "p.json"
     out.write_text("my robot's params\n")

@@ -14,6 +14,20 @@ from __future__ import annotations
 import argparse
 
 
+# studies.montecarlo.DRIVE_MODES (not imported here: it would bring JAX into the parser)
+DRIVE_CHOICES = ("auto", "conservative", "given")
+
+
+def add_drive_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """--drive, the drive ranges of ``drive_ranges``; ``what`` says what they are for."""
+    p.add_argument("--drive", choices=DRIVE_CHOICES, default="auto",
+                   help=f"{what}: 'conservative' ranges (latency up to half a tick, current "
+                        "loop up to 0.2 ms, a gearhead of 2,000-10,000 N m/rad with up to "
+                        "0.2 deg backlash), 'given' (the params' drive section only), 'auto' "
+                        "(default: conservative when the params have no drive section, i.e. "
+                        "the drive was not measured)")
+
+
 def add_drive_safety_arguments(p: argparse.ArgumentParser) -> None:
     """--encoder-phases, --drive, --margin-samples, --min-gain-margin, --min-phase-margin,
     --allow-saturation."""
@@ -21,12 +35,7 @@ def add_drive_safety_arguments(p: argparse.ArgumentParser) -> None:
                    help="average the cost over this many sub-count offsets of the encoder "
                         "grid (smooths the cost's quantisation roughness; costs that many "
                         "times the rollouts; default %(default)s)")
-    p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
-                   help="drive effects the gains must be safe for: 'conservative' ranges "
-                        "(latency up to half a tick, current loop up to 0.2 ms, a gearhead "
-                        "of 2,000-10,000 N m/rad with up to 0.2 deg backlash), 'given' (the "
-                        "params' drive section only), 'auto' (default: conservative when the "
-                        "params have no drive section, i.e. the drive was not measured)")
+    add_drive_argument(p, "drive effects the gains must be safe for")
     p.add_argument("--margin-samples", type=int, default=32,
                    help="plants drawn from the ranges whose linearised loops must keep the "
                         "margins (besides the nominal one; default %(default)s)")

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import os
 
+from fivebar_jax.cli.drive_safety_options import add_drive_argument
 from fivebar_jax.cli.trajectory_options import FILE_HELP
 
 _TOLERANCE_DEFAULT = ("default exact; with --from-identification the table "
@@ -57,12 +58,8 @@ def add_arguments(p):
                    help="encoder noise standard deviation [counts] (overrides the JSON)")
     p.add_argument("--delay-probability", type=float, default=None,
                    help="probability of one extra tick of actuation delay (overrides the JSON)")
-    p.add_argument("--drive", choices=("auto", "conservative", "given"), default="auto",
-                   help="drive effects of the sampled plants: 'given' (the params' drive "
-                        "section), 'conservative' (the ranges `fivebar tune` is safe for: "
-                        "latency, current loop, a compliant backlashed gear), 'auto' "
-                        "(default: conservative when the params have no drive section, i.e. "
-                        "the drive was not measured, as `fivebar tune`)")
+    add_drive_argument(p, "drive effects of the sampled plants (those `fivebar tune` makes "
+                          "the gains safe for by default)")
     p.add_argument("--chunk", type=int, default=None,
                    help="rollouts per batch (memory bound; default 8192 without encoder noise "
                         "or random delay, else 512)")
